@@ -1,0 +1,561 @@
+"""Confounders, a known-answer environment and the evaluation protocol shared by every script.
+
+This is the one module the algorithm scripts import (the scripts never import each other, as in CleanRL):
+
+- ``ConfoundedAction``: a gymnasium wrapper that sends ``a~_t = a_t + u_t`` to the environment, for the confounder
+  kinds in ``KINDS`` (``iid`` is the DoSAC paper's setting, section 5; see ``README.md`` for every kind's formula).
+- ``ConfoundedLQEnv`` (registered as ``ConfoundedLQ-v0``): a linear-quadratic task with an AR(1) confounder inside
+  whose deconfounded and confounded solutions are known in closed form (``lq_*`` functions).
+- ``make``, ``check_args``, ``evaluate``, ``final_evaluation``, ``periodic_evaluation``, ``lq_report``,
+  ``write_summary`` and ``Progress``: what a training script needs to build its envs, reject bad input, evaluate a
+  policy clean, confounded and across noise scales, and write ``runs/{run_name}/summary.json``.
+
+Example:
+    >>> import gymnasium as gym
+    >>> env = ConfoundedAction(gym.make("Pendulum-v1"), kind="iid", std=0.5, seed=0)
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> sorted(k for k in info if k in ("u", "executed_action"))
+    ['executed_action', 'u']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = [
+    "KINDS",
+    "Confounder",
+    "ConfoundedAction",
+    "ConfoundedLQEnv",
+    "UsageError",
+    "make",
+    "check_args",
+    "confounder_from_args",
+    "evaluate",
+    "periodic_evaluation",
+    "final_evaluation",
+    "lq_stationary_cov",
+    "lq_stationary_reward",
+    "lq_return",
+    "lq_slope",
+    "lq_k_obs",
+    "lq_lambda",
+    "lq_report",
+    "write_summary",
+    "Progress",
+]
+
+KINDS = ("none", "iid", "ar1", "episodic", "ma", "replace")
+"""Confounder kinds: ``none`` clean; ``iid`` the paper's; ``ar1``, ``episodic`` and ``ma`` carry memory (a backdoor
+path opens); ``replace`` is Tessler et al.'s action-robustness perturbation, a control, not a confounder."""
+
+LQ_ID = "ConfoundedLQ-v0"
+
+
+class UsageError(ValueError):
+    """Bad input from the command line: reported as one line, never as a traceback."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Confounder:
+    """Parameters of an additive action confounder (see ``ConfoundedAction``)."""
+
+    kind: str = "iid"
+    mean: float = 0.0
+    std: float = 1.0
+    rho: float = 0.0
+    clip: bool = True
+    horizon: int = 0
+    ma_average: bool = False
+    shared: bool = False
+    prob: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"confounder kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if not (self.std >= 0 and math.isfinite(self.std)):
+            raise ValueError(f"confounder std must be a finite number >= 0, got {self.std}")
+        if not math.isfinite(self.mean):
+            raise ValueError(f"confounder mean must be finite, got {self.mean}")
+        if not abs(self.rho) < 1:
+            raise ValueError(f"confounder rho must satisfy |rho| < 1, got {self.rho}")
+        if self.horizon < 0:
+            raise ValueError(f"confounder horizon H must be >= 0, got {self.horizon}")
+        if not 0 <= self.prob <= 1:
+            raise ValueError(f"confounder prob (alpha) must lie in [0, 1], got {self.prob}")
+
+    @property
+    def marginal_std(self) -> float:
+        """Standard deviation of each component of u_t in the stationary regime (``replace``: not additive, 0)."""
+        if self.kind in ("none", "replace"):
+            return 0.0
+        if self.kind == "ma":
+            # sum of H + 1 independent draws: std sqrt(H + 1); their average: std / sqrt(H + 1)
+            n = self.horizon + 1
+            return self.std / math.sqrt(n) if self.ma_average else self.std * math.sqrt(n)
+        return self.std
+
+
+class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Adds a hidden confounder to the agent's action: the environment receives ``a~_t = a_t + u_t``.
+
+    Kinds (``u_t`` per action dimension, ``mean`` mu, ``std`` sigma):
+
+    - ``none``: u_t = 0.
+    - ``iid``: u_t ~ N(mu, sigma^2), the DoSAC paper's setting (no backdoor path: method notes P2).
+    - ``ar1``: u_t = mu + rho (u_{t-1} - mu) + sigma sqrt(1 - rho^2) eps_t, u_0 ~ N(mu, sigma^2) at reset: the same
+      marginal as ``iid`` with lag-1 correlation rho.
+    - ``episodic``: u_t = c, c ~ N(mu, sigma^2) drawn at each reset (a hidden actuator bias).
+    - ``ma``: u_t = mu + e_t + e_{t-1} + ... + e_{t-H}, e ~ N(0, sigma^2) (Swamy et al. 2022), or their average with
+      ``ma_average``; the history is drawn afresh at reset, so the process is stationary from the first step.
+    - ``replace``: with probability ``prob`` the executed action is a uniform draw in the action box, else a_t
+      (Tessler et al. 2019); ``u`` is reported as the difference.
+
+    ``shared`` draws one scalar per step and broadcasts it to every action dimension (Swamy et al.'s setting).
+    The sum is clipped to the action bounds unless ``clip=False``. ``info["u"]`` and ``info["executed_action"]``
+    report what was added and what was sent. Randomness comes from the wrapper's own generator, seeded by ``seed``
+    and reseeded by ``reset(seed=...)``, independent of the environment's.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> env = ConfoundedAction(gym.make("Pendulum-v1"), kind="ar1", std=0.3, rho=0.9, seed=1)
+        >>> _ = env.reset(seed=1)
+        >>> info = env.step(np.zeros(1, dtype=np.float32))[-1]
+        >>> bool(np.all(np.abs(info["executed_action"]) <= 2.0))
+        True
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        kind: str = "iid",
+        mean: float = 0.0,
+        std: float = 1.0,
+        rho: float = 0.0,
+        clip: bool = True,
+        seed: int | None = None,
+        horizon: int = 0,
+        ma_average: bool = False,
+        shared: bool = False,
+        prob: float = 0.0,
+    ):
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise ValueError(f"ConfoundedAction needs a Box action space, got {type(env.action_space).__name__}")
+        gym.utils.RecordConstructorArgs.__init__(self, kind=kind, mean=mean, std=std, rho=rho, clip=clip, seed=seed,
+                                                 horizon=horizon, ma_average=ma_average, shared=shared, prob=prob)
+        gym.Wrapper.__init__(self, env)
+        self.confounder = Confounder(kind, mean, std, rho, clip, horizon, ma_average, shared, prob)
+        self._seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.u = np.zeros(env.action_space.shape)
+        self._history = np.zeros((horizon + 1, *env.action_space.shape))
+
+    def _draw(self, scale: float) -> np.ndarray:
+        c = self.confounder
+        shape = (1,) * len(self.u.shape) if c.shared else self.u.shape
+        return np.broadcast_to(self.rng.normal(0.0, scale, size=shape), self.u.shape).copy()
+
+    def _restart(self):
+        c = self.confounder
+        if c.kind in ("iid", "ar1", "episodic"):
+            self.u = c.mean + self._draw(c.std)
+        elif c.kind == "ma":
+            self._history = np.stack([self._draw(c.std) for _ in range(c.horizon + 1)])
+        else:
+            self.u = np.zeros(self.u.shape)
+
+    def _advance(self, action: np.ndarray) -> np.ndarray:
+        """Returns the executed action for this step and sets ``self.u`` to the noise added in it."""
+        c = self.confounder
+        low, high = self.action_space.low, self.action_space.high
+        if c.kind == "iid":
+            self.u = c.mean + self._draw(c.std)
+        elif c.kind == "ar1":
+            self.u = c.mean + c.rho * (self.u - c.mean) + self._draw(c.std * math.sqrt(1.0 - c.rho**2))
+        elif c.kind == "ma":
+            self._history = np.concatenate([self._draw(c.std)[None], self._history[:-1]])
+            total = self._history.sum(0)
+            self.u = c.mean + (total / (c.horizon + 1) if c.ma_average else total)
+        elif c.kind == "replace":
+            if self.rng.random() < c.prob:
+                executed = self.rng.uniform(low, high)
+                self.u = executed - action
+                return executed
+            self.u = np.zeros(self.u.shape)
+            return np.asarray(action, dtype=np.float64)
+        # "none" keeps u = 0; "episodic" keeps the bias drawn at reset
+        executed = action + self.u
+        return np.clip(executed, low, high) if c.clip else executed
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            # a generator of our own, never the env's: the same integer must not give correlated streams
+            self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xC0F,)))
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._restart()
+        return obs, info
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        executed = self._advance(action)
+        obs, reward, terminated, truncated, info = self.env.step(executed.astype(self.action_space.dtype))
+        info["u"] = self.u.copy()
+        info["executed_action"] = executed.copy()
+        return obs, reward, terminated, truncated, info
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The known-answer environment (method notes, section 5)
+# --------------------------------------------------------------------------------------------------------------
+
+
+class ConfoundedLQEnv(gym.Env):
+    """``s_{t+1} = s_t + beta (a_t + u_t) + sigma_w w_t``, ``r_t = -|s_{t+1}|^2``, u_t an AR(1) confounder hidden
+    from the agent (only in ``info["u"]``), s_0 ~ N(0, I), 50 steps (the ``ConfoundedLQ-v0`` time limit).
+
+    Under do(s) the best linear gain is ``k_do = 1 / beta`` (a = -k s) whatever rho; a learner that takes replay
+    data as unconfounded drifts to ``k_obs = 1 / beta + c``, c the slope of u_t on s_t in its data (``lq_k_obs``).
+    The nominal action is clipped to the box; the confounder is added unclipped so the closed forms stay exact.
+    The env keeps running sums of s_t u_t and s_t^2 over all its steps, so the slope c of the data it generated
+    can be read off (``data_slope``).
+
+    Example:
+        >>> import gymnasium as gym
+        >>> env = gym.make("ConfoundedLQ-v0", rho=0.8, sigma=0.5)
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, env.action_space.high.tolist()
+        ((1,), [3.0])
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, beta: float = 1.0, sigma: float = 0.5, rho: float = 0.8, sigma_w: float = 0.0, dim: int = 1,
+                 action_bound: float = 3.0, render_mode: str | None = None):
+        if not abs(rho) < 1:
+            raise ValueError(f"ConfoundedLQ rho must satisfy |rho| < 1, got {rho}")
+        if sigma < 0 or sigma_w < 0:
+            raise ValueError(f"ConfoundedLQ sigma and sigma_w must be >= 0, got {sigma}, {sigma_w}")
+        if beta == 0:
+            raise ValueError("ConfoundedLQ beta must be non-zero")
+        self.beta, self.sigma, self.rho, self.sigma_w = float(beta), float(sigma), float(rho), float(sigma_w)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        self.action_space = gym.spaces.Box(-action_bound, action_bound, (dim,), np.float32)
+        self.render_mode = render_mode
+        self.s = np.zeros(dim)
+        self.u = np.zeros(dim)
+        self.moments = np.zeros(3)  # sum s_t u_t, sum s_t^2, count (all steps since construction)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.s = self.np_random.normal(size=self.s.shape)
+        self.u = self.np_random.normal(0.0, self.sigma, size=self.s.shape)  # u_0 ~ N(0, sigma^2), stationary
+        return self.s.astype(np.float32), {}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low, self.action_space.high)
+        u = self.u
+        self.moments += (float(self.s @ u), float(self.s @ self.s), self.s.size)
+        self.s = self.s + self.beta * (a + u) + self.sigma_w * self.np_random.normal(size=self.s.shape)
+        reward = -float(self.s @ self.s)
+        eps = self.np_random.normal(size=u.shape)
+        self.u = self.rho * u + self.sigma * math.sqrt(1.0 - self.rho**2) * eps
+        return self.s.astype(np.float32), reward, False, False, {"u": u.copy(), "executed_action": a + u}
+
+    @property
+    def data_slope(self) -> float:
+        """The least-squares slope c of u_t on s_t over every step this env has taken (nan before any)."""
+        su, ss, _ = self.moments
+        return su / ss if ss > 0 else float("nan")
+
+
+gym.register(LQ_ID, entry_point=ConfoundedLQEnv, max_episode_steps=50)
+
+
+def _lq_system(k, rho, beta, sigma, sigma_w, sigma_a):
+    # z_t = (s_t, u_t); s_{t+1} = (1 - beta k) s_t + beta u_t + noise, u_{t+1} = rho u_t + sigma sqrt(1-rho^2) eps
+    f = np.array([[1.0 - beta * k, beta], [0.0, rho]])
+    q = np.diag([sigma_w**2 + (beta * sigma_a) ** 2, sigma**2 * (1.0 - rho**2)])
+    return f, q
+
+
+def lq_stationary_cov(k, rho, beta=1.0, sigma=0.5, sigma_w=0.0, sigma_a=0.0) -> np.ndarray:
+    """Stationary covariance of (s_t, u_t) under a = -k s + sigma_a e (discrete Lyapunov equation P = F P F' + Q)."""
+    f, q = _lq_system(k, rho, beta, sigma, sigma_w, sigma_a)
+    if abs(1.0 - beta * k) >= 1.0:
+        raise ValueError(f"gain k={k} does not stabilise the system (|1 - beta k| >= 1)")
+    p = np.linalg.solve(np.eye(4) - np.kron(f, f), q.reshape(-1))
+    return p.reshape(2, 2)
+
+
+def lq_stationary_reward(k, rho, beta=1.0, sigma=0.5, sigma_w=0.0, sigma_a=0.0) -> float:
+    """Expected per-step reward -E[s_{t+1}^2] of gain k in the stationary regime (method notes' table)."""
+    return -float(lq_stationary_cov(k, rho, beta, sigma, sigma_w, sigma_a)[0, 0])
+
+
+def lq_return(k, rho, beta=1.0, sigma=0.5, sigma_w=0.0, sigma_a=0.0, horizon=50) -> float:
+    """Exact expected return of one ``ConfoundedLQ-v0`` episode (s_0 ~ N(0,1), u_0 ~ N(0, sigma^2)) under gain k."""
+    f, q = _lq_system(k, rho, beta, sigma, sigma_w, sigma_a)
+    p, total = np.diag([1.0, sigma**2]), 0.0
+    for _ in range(horizon):
+        p = f @ p @ f.T + q
+        total -= p[0, 0]
+    return float(total)
+
+
+def lq_slope(k, rho, beta=1.0, sigma=0.5, sigma_w=0.0, sigma_a=0.0) -> float:
+    """The slope c = Cov(u_t, s_t) / Var(s_t) of the confounder on the state in the data that gain k generates."""
+    p = lq_stationary_cov(k, rho, beta, sigma, sigma_w, sigma_a)
+    return float(p[0, 1] / p[0, 0])
+
+
+def lq_k_obs(rho, beta=1.0, sigma=0.5, sigma_w=0.0, sigma_a=0.0, iters=200) -> float:
+    """The confounded fixed point k = 1/beta + c(k) of a learner that fits Q on its own data (gamma = 0)."""
+    k = 1.0 / beta
+    for _ in range(iters):
+        k = 1.0 / beta + lq_slope(k, rho, beta, sigma, sigma_w, sigma_a)
+    return float(k)
+
+
+def lq_lambda(k_hat, k_do, k_obs) -> float:
+    """Confounding index (k_hat - k_do) / (k_obs - k_do): 0 deconfounded, 1 fully confounded (nan if k_obs = k_do)."""
+    return float((k_hat - k_do) / (k_obs - k_do)) if abs(k_obs - k_do) > 1e-9 else float("nan")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Building envs and checking input
+# --------------------------------------------------------------------------------------------------------------
+
+
+def make(env_id: str, confounder: Confounder, seed: int | None = None, **kwargs) -> gym.Env:
+    """``gym.make(env_id)`` with the confounder applied: the wrapper, or on ConfoundedLQ-v0 its own AR(1) inside."""
+    if env_id == LQ_ID:
+        if confounder.kind not in ("none", "iid", "ar1") or confounder.mean != 0.0 or confounder.shared:
+            raise ValueError(f"{LQ_ID} carries its own zero-mean AR(1) confounder: use --confounder none, iid or ar1 "
+                             f"with mean 0 (got {confounder.kind}, mean {confounder.mean})")
+        sigma = 0.0 if confounder.kind == "none" else confounder.std
+        rho = confounder.rho if confounder.kind == "ar1" else 0.0
+        return gym.make(env_id, sigma=sigma, rho=rho, **kwargs)
+    env = gym.make(env_id, **kwargs)
+    if confounder.kind == "none":
+        return env
+    fields = dataclasses.asdict(confounder)
+    return ConfoundedAction(env, seed=seed, **fields)
+
+
+def confounder_from_args(args, evaluation: bool = False) -> Confounder:
+    """The training confounder from a script's ``--confounder-*`` flags, or with ``evaluation`` the one the
+    confounded evaluation uses: each ``--eval-confounder-*`` flag where given, else the training value; when
+    training is clean and no evaluation kind is given, the paper's ``iid`` (so ``--confounder none`` alone gives
+    the appendix protocol: train clean, evaluate clean and confounded)."""
+    train = Confounder(args.confounder, args.confounder_mean, args.confounder_std, args.confounder_rho,
+                       args.confounder_clip, args.confounder_horizon, args.confounder_ma_average,
+                       args.confounder_shared, args.confounder_prob)
+    if not evaluation:
+        return train
+    kind = args.eval_confounder or ("iid" if train.kind == "none" else train.kind)
+    pick = {f: getattr(args, f"eval_confounder_{f}") for f in ("mean", "std", "rho")}
+    return dataclasses.replace(train, kind=kind, **{f: v for f, v in pick.items() if v is not None})
+
+
+def check_args(args) -> None:
+    """Validates a script's parsed ``Args``; on bad input prints one line to stderr and exits with status 2."""
+    try:
+        _check_args(args)
+    except (UsageError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _check_args(args) -> None:
+    try:
+        gym.spec(args.env_id)
+    except gym.error.Error as e:
+        raise UsageError(f"--env-id {args.env_id!r} is not a registered gymnasium environment ({e})") from None
+    for name in ("total_timesteps", "num_envs", "eval_episodes"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.eval_frequency < 0:
+        raise UsageError(f"--eval-frequency must be >= 0 (0 turns periodic evaluation off), got {args.eval_frequency}")
+    if hasattr(args, "learning_starts") and args.learning_starts >= args.total_timesteps:
+        raise UsageError(f"--learning-starts ({args.learning_starts}) must be smaller than --total-timesteps "
+                         f"({args.total_timesteps}), or no gradient update ever runs")
+    if any(s < 0 or not math.isfinite(s) for s in args.eval_confounder_stds):
+        raise UsageError(f"--eval-confounder-stds must be finite and >= 0, got {list(args.eval_confounder_stds)}")
+    try:
+        env = gym.make(args.env_id)
+    except gym.error.Error as e:
+        raise UsageError(f"--env-id {args.env_id}: {e}") from None
+    space = env.action_space
+    env.close()
+    if not isinstance(space, gym.spaces.Box):
+        raise UsageError(f"--env-id {args.env_id} has a {type(space).__name__} action space; "
+                         "these scripts need a continuous (Box) one")
+    for evaluation in (False, True):
+        try:
+            make(args.env_id, confounder_from_args(args, evaluation), seed=0).close()
+        except ValueError as e:
+            raise UsageError(f"{'--eval-confounder' if evaluation else '--confounder'}: {e}") from None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Evaluation and outputs
+# --------------------------------------------------------------------------------------------------------------
+
+Policy = Callable[[np.ndarray], np.ndarray]
+"""A deterministic policy: a batch of observations (1, obs_dim) -> a batch of actions (1, act_dim)."""
+
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's, the same for every method
+
+
+def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int,
+             obs_transform: Callable[[np.ndarray], np.ndarray] | None = None) -> dict:
+    """Runs ``episodes`` episodes of ``policy`` on ``env_id`` under ``confounder`` and returns their raw returns.
+
+    Episode i is reset with seed ``seed + EVAL_SEED_OFFSET + i`` (the confounder too), so clean and confounded
+    evaluations of one run start from the same states. ``obs_transform`` maps raw observations to the policy's
+    input (frozen normalisation statistics for PPO); returns are always the environment's own rewards.
+    """
+    env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder))
+    returns, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        while True:
+            x = obs_transform(obs[None]) if obs_transform is not None else obs[None]
+            obs, _, terminated, truncated, info = env.step(policy(x)[0])
+            if terminated or truncated:
+                returns.append(float(info["episode"]["r"]))
+                lengths.append(int(info["episode"]["l"]))
+                break
+    env.close()
+    return {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "returns": returns, "lengths": lengths}
+
+
+def periodic_evaluation(policy: Policy, args, writer, global_step: int, history: list, **kwargs) -> None:
+    """Evaluates clean and confounded, logs ``eval/episodic_return_clean`` and ``eval/episodic_return_confounded``
+    (the paper's Fig. 3, middle and bottom rows) and appends both means to ``history``."""
+    point = {"step": int(global_step)}
+    for name, confounder in (("clean", Confounder("none")), ("confounded", confounder_from_args(args, True))):
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, **kwargs)
+        writer.add_scalar(f"eval/episodic_return_{name}", result["mean"], global_step)
+        point[name] = result["mean"]
+    history.append(point)
+
+
+def final_evaluation(policy: Policy, args, **kwargs) -> dict:
+    """The evaluation protocol at the end of a run: ``clean``, ``confounded`` (the evaluation confounder) and the
+    sensitivity ``sweep`` (the evaluation confounder at each of ``--eval-confounder-stds``; the paper's Fig. 4)."""
+    confounder = confounder_from_args(args, evaluation=True)
+    out = {
+        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed, **kwargs),
+        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, **kwargs),
+        "confounder": dataclasses.asdict(confounder) | {"marginal_std": confounder.marginal_std},
+        "sweep": [],
+    }
+    for std in args.eval_confounder_stds:
+        swept = dataclasses.replace(confounder, std=float(std))
+        out["sweep"].append({"confounder_std": float(std), **evaluate(policy, args.env_id, swept, args.eval_episodes,
+                                                           args.seed, **kwargs)})
+    return out
+
+
+def lq_report(policy: Policy, args, envs) -> dict:
+    """For a run on ConfoundedLQ-v0: the learned gain k_hat (slope of the deterministic action over a state grid),
+    k_do, k_obs = 1/beta + c with c measured on the training data, lambda, and the evaluation returns clean, at
+    rho and at -rho next to their closed-form values for gain k_hat."""
+    lq = envs.envs[0].unwrapped
+    beta, sigma, rho = lq.beta, lq.sigma, lq.rho
+    grid = np.linspace(-1.0, 1.0, 21, dtype=np.float32)[:, None]
+    actions = np.concatenate([policy(g[None]) for g in grid])[:, 0]
+    k_hat = -float(np.polyfit(grid[:, 0], actions, 1)[0])
+    moments = np.sum([e.unwrapped.moments for e in envs.envs], axis=0)
+    c = float(moments[0] / moments[1]) if moments[1] > 0 else float("nan")
+    k_do, k_obs = 1.0 / beta, 1.0 / beta + c
+    out = {"k_hat": k_hat, "k_do": k_do, "k_obs": k_obs, "data_slope": c, "lambda": lq_lambda(k_hat, k_do, k_obs),
+           "beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
+    cases = {"clean": Confounder("none"), "rho": Confounder("ar1", std=sigma, rho=rho),
+             "minus_rho": Confounder("ar1", std=sigma, rho=-rho)}
+    for name, confounder in cases.items():
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
+        try:
+            closed = lq_return(k_hat, confounder.rho, beta, confounder.std if confounder.kind != "none" else 0.0,
+                               lq.sigma_w)
+        except ValueError:
+            closed = float("nan")
+        out["eval"][name] = {"mean": result["mean"], "std": result["std"], "closed_form": closed}
+    return out
+
+
+def _versions() -> dict:
+    import torch  # the scripts import it anyway; kept local so the module works without it for env-only use
+
+    out = {"python": platform.python_version(), "numpy": np.__version__, "gymnasium": gym.__version__,
+           "torch": torch.__version__}
+    try:
+        import mujoco
+
+        out["mujoco"] = mujoco.__version__
+    except ImportError:
+        pass
+    return out
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
+def write_summary(run_dir: str, args, **fields) -> str:
+    """Writes ``run_dir/summary.json`` atomically (temporary file, then rename): the arguments, the library
+    versions and every field given (wall time, steps/s, training returns, ``eval``...). Returns its path."""
+    os.makedirs(run_dir, exist_ok=True)
+    path = os.path.join(run_dir, "summary.json")
+    data = {"args": dataclasses.asdict(args), "versions": _versions(), **fields}
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(_jsonable(data), f, indent=2, allow_nan=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+class Progress:
+    """A one-line progress display on stderr (steps, steps/s, last return, time left), only on a terminal."""
+
+    def __init__(self, total: int, enabled: bool | None = None, interval: float = 1.0):
+        self.total, self.interval = total, interval
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.start = self.last = time.time()
+
+    def update(self, step: int, last_return: float | None = None) -> None:
+        now = time.time()
+        if not self.enabled or now - self.last < self.interval:
+            return
+        self.last = now
+        sps = step / max(now - self.start, 1e-9)
+        left = (self.total - step) / max(sps, 1e-9)
+        ret = "" if last_return is None else f"  return {last_return:.1f}"
+        print(f"\r{step}/{self.total} steps  {sps:.0f} steps/s{ret}  {left / 60:.1f} min left ", end="",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled:
+            print(file=sys.stderr)

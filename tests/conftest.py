@@ -1,0 +1,55 @@
+"""Shared helpers: run a training script as a user would, read what it wrote."""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+# tiny budgets that still reach every code path: random phase, updates, delayed actor steps, the logging branch
+# (every 100 iterations), periodic and final evaluation, the sweep; Pendulum's 200-step episodes end in truncation
+TINY = ["--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--hidden-dim", "32",
+        "--eval-frequency", "250", "--eval-episodes", "2", "--eval-confounder-stds", "0.3", "1.2", "--buffer-size", "1000"]
+
+
+def run_script(script, *flags, cwd, check=True, timeout=600):
+    """Runs `python script flags...` in `cwd` with one torch thread; returns the CompletedProcess."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, str(ROOT / script), *map(str, flags)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def read_summary(cwd, run_name):
+    return json.loads((Path(cwd) / "runs" / run_name / "summary.json").read_text())
+
+
+def scalar_tags(cwd, run_name):
+    """The TensorBoard scalar tags a run wrote, with their number of points."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(Path(cwd) / "runs" / run_name), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: len(acc.Scalars(tag)) for tag in acc.Tags()["scalars"]}
+
+
+def assert_eval_finite(summary, sweep_stds=(0.3, 1.2)):
+    ev = summary["eval"]
+    for name in ("clean", "confounded"):
+        assert len(ev[name]["returns"]) >= 1 and all(math.isfinite(r) for r in ev[name]["returns"])
+        assert math.isfinite(ev[name]["mean"]) and math.isfinite(ev[name]["std"])
+    assert [p["confounder_std"] for p in ev["sweep"]] == list(sweep_stds)
+    assert all(math.isfinite(p["mean"]) for p in ev["sweep"])
+    assert math.isfinite(summary["sps"]) and summary["wall_time"] > 0
+
+
+@pytest.fixture(scope="session")
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("runs")

@@ -1,0 +1,167 @@
+"""The confounder wrapper: statistics, memory, clipping, seeding, validation, gymnasium's env checker."""
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import confounding
+from confounding import ConfoundedAction
+
+
+class RecordingEnv(gym.Env):
+    """A tiny env that records the action it received; episodes last `length` steps (then terminate)."""
+
+    def __init__(self, dim=2, bound=100.0, length=50):
+        self.action_space = gym.spaces.Box(-bound, bound, (dim,), np.float64)
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.length, self.t, self.received = length, 0, []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.received.append(np.array(action))
+        self.t += 1
+        return np.zeros(1, np.float32), 0.0, self.t >= self.length, False, {}
+
+
+def collect_u(n_steps, seed=0, episode_length=50, **kw):
+    """Rolls the wrapper with a zero nominal action; returns u per step (n_steps, dim) and the episode index."""
+    env = ConfoundedAction(RecordingEnv(length=episode_length), seed=seed, **kw)
+    env.reset(seed=seed)
+    us, episodes, episode = [], [], 0
+    for _ in range(n_steps):
+        _, _, terminated, _, info = env.step(np.zeros(2))
+        us.append(info["u"])
+        episodes.append(episode)
+        if terminated:
+            env.reset()
+            episode += 1
+    return np.array(us), np.array(episodes)
+
+
+def lag_corr(x, k):
+    return float(np.corrcoef(x[:-k], x[k:])[0, 1])
+
+
+def test_iid_moments():
+    """Test that iid u has the requested mean and std per dimension."""
+    u, _ = collect_u(20000, kind="iid", mean=0.5, std=2.0)
+    np.testing.assert_allclose(u.mean(0), 0.5, atol=0.06)  # 4 standard errors: 4 * 2 / sqrt(20000)
+    np.testing.assert_allclose(u.std(0), 2.0, rtol=0.03)
+    assert abs(lag_corr(u[:, 0], 1)) < 0.03
+
+
+def test_ar1_lag1_autocorrelation_and_marginal():
+    """Test that ar1 keeps the iid marginal and has lag-1 autocorrelation rho within episodes."""
+    u, ep = collect_u(40000, kind="ar1", std=1.0, rho=0.8, episode_length=1000)
+    np.testing.assert_allclose(u.std(0), 1.0, rtol=0.05)
+    same = ep[1:] == ep[:-1]
+    for d in range(2):
+        r = np.corrcoef(u[:-1, d][same], u[1:, d][same])[0, 1]
+        assert abs(r - 0.8) < 0.02
+
+
+def test_ar1_restarts_at_reset():
+    """Test that ar1 is redrawn at reset: the first u of an episode does not carry over the last one."""
+    u, ep = collect_u(40000, kind="ar1", std=1.0, rho=0.95, episode_length=10)
+    starts = np.flatnonzero(ep[1:] != ep[:-1]) + 1
+    assert abs(np.corrcoef(u[starts - 1, 0], u[starts, 0])[0, 1]) < 0.05
+
+
+def test_episodic_constant_within_and_different_across_episodes():
+    """Test that episodic u is constant within an episode and differs between episodes."""
+    u, ep = collect_u(500, kind="episodic", std=1.0, episode_length=50)
+    firsts = []
+    for e in np.unique(ep):
+        block = u[ep == e]
+        assert np.all(block == block[0])
+        firsts.append(block[0])
+    firsts = np.array(firsts)
+    assert len(np.unique(firsts[:, 0])) == len(firsts)
+    assert 0.3 < firsts[:, 0].std() < 2.0
+
+
+def test_clipping_to_action_bounds():
+    """Test that a + u is clipped to the bounds by default, and passes unclipped with clip=False."""
+    for clip in (True, False):
+        env = ConfoundedAction(RecordingEnv(bound=0.4), kind="iid", std=1.0, clip=clip, seed=3)
+        env.reset(seed=3)
+        infos = [env.step(np.full(2, 0.3))[-1] for _ in range(200)]
+        sent = np.array(env.unwrapped.received)
+        np.testing.assert_array_equal(sent, np.array([i["executed_action"] for i in infos]))
+        np.testing.assert_allclose(np.array([i["u"] for i in infos]), np.array([i["u"] for i in infos]))
+        if clip:
+            assert np.all(np.abs(sent) <= 0.4) and np.any(np.abs(sent) == 0.4)
+            np.testing.assert_allclose(sent, np.clip(0.3 + np.array([i["u"] for i in infos]), -0.4, 0.4))
+        else:
+            np.testing.assert_allclose(sent, 0.3 + np.array([i["u"] for i in infos]))
+            assert np.any(np.abs(sent) > 0.4)
+
+
+def test_none_sends_the_nominal_action():
+    """Test that kind none adds nothing."""
+    env = ConfoundedAction(RecordingEnv(), kind="none", seed=0)
+    env.reset(seed=0)
+    a = np.array([0.25, -1.5])
+    info = env.step(a)[-1]
+    np.testing.assert_array_equal(env.unwrapped.received[-1], a)
+    np.testing.assert_array_equal(info["u"], 0.0)
+
+
+@pytest.mark.parametrize("kind", ["iid", "ar1", "episodic", "ma", "replace"])
+def test_same_seed_same_noise(kind):
+    """Test that the same seed gives the same u and another seed a different one."""
+    kw = dict(kind=kind, std=1.0, rho=0.5, horizon=3, prob=0.5)
+    a, _ = collect_u(300, seed=7, **kw)
+    b, _ = collect_u(300, seed=7, **kw)
+    c, _ = collect_u(300, seed=8, **kw)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(std=-0.1), "std must be a finite number >= 0"),
+        (dict(rho=1.0), r"\|rho\| < 1"),
+        (dict(rho=-1.2), r"\|rho\| < 1"),
+        (dict(kind="gaussian"), "kind must be one of"),
+        (dict(horizon=-1), "horizon H must be >= 0"),
+        (dict(prob=1.5), r"prob \(alpha\) must lie in \[0, 1\]"),
+        (dict(prob=-0.1), r"prob \(alpha\) must lie in \[0, 1\]"),
+    ],
+)
+def test_bad_parameters_rejected(kw, match):
+    """Test that every bad parameter raises a ValueError naming it."""
+    with pytest.raises(ValueError, match=match):
+        ConfoundedAction(RecordingEnv(), **kw)
+
+
+def test_non_box_action_space_rejected():
+    """Test that a discrete action space is refused."""
+    with pytest.raises(ValueError, match="needs a Box action space"):
+        ConfoundedAction(gym.make("CartPole-v1"))
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", "Pendulum-v1", "LunarLanderContinuous-v3"])
+@pytest.mark.parametrize("kind", ["iid", "ar1", "episodic"])
+def test_check_env_passes_on_wrapped_envs(env_id, kind):
+    """Test that gymnasium's env checker accepts the wrapped MuJoCo, classic-control and box2d envs."""
+    env = ConfoundedAction(gym.make(env_id).unwrapped, kind=kind, std=0.5, rho=0.5, seed=0)
+    check_env(env, skip_render_check=True)
+
+
+def test_make_applies_confounder_and_is_reproducible():
+    """Test that confounding.make wraps the env and that reset(seed) fixes the whole episode."""
+    cfg = confounding.Confounder("ar1", std=0.5, rho=0.9)
+
+    def rollout():
+        env = confounding.make("Pendulum-v1", cfg)
+        env.reset(seed=5)
+        return np.array([env.step(np.zeros(1, np.float32))[-1]["u"] for _ in range(20)])
+
+    np.testing.assert_array_equal(rollout(), rollout())
+    assert not isinstance(confounding.make("Pendulum-v1", confounding.Confounder("none")), ConfoundedAction)

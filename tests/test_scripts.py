@@ -1,0 +1,85 @@
+"""Every training script as a user runs it: smoke runs that reach every code path, reproducibility, bad input."""
+import math
+from pathlib import Path
+
+import pytest
+
+from conftest import TINY, assert_eval_finite, read_summary, run_script, scalar_tags
+
+# script -> TensorBoard tags only that script writes (beyond the shared ones checked for all)
+SCRIPTS = {
+    "sac_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss", "losses/alpha",
+                                 "losses/alpha_loss", "losses/qf1_values"],
+}
+SHARED_TAGS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS",
+               "eval/episodic_return_clean", "eval/episodic_return_confounded"]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_smoke_reaches_every_path(script, workdir):
+    """Test that a tiny run updates, logs, evaluates periodically and at the end, sweeps, saves, and writes finite numbers."""
+    name = f"smoke_{script}"
+    proc = run_script(script, *TINY, "--env-id", "Pendulum-v1", "--confounder", "ar1", "--no-confounder-clip",
+                      "--save-model", "--run-name", name, cwd=workdir)
+    summary = read_summary(workdir, name)
+    assert_eval_finite(summary)
+    assert summary["global_step"] == 500
+    assert [p["step"] for p in summary["eval"]["periodic"]] == [250, 500]
+    assert summary["train"]["episodes"] == 2 and all(math.isfinite(r) for r in summary["train"]["last_returns"])
+    assert summary["eval"]["confounder"]["kind"] == "ar1"
+    assert Path(summary["model_path"]).is_absolute() or (workdir / summary["model_path"]).is_file()
+    tags = scalar_tags(workdir, name)
+    for tag in SHARED_TAGS + SCRIPTS[script]:
+        assert tags.get(tag, 0) >= 1, f"{tag} not logged; got {sorted(tags)}"
+    assert tags["eval/episodic_return_clean"] == 2
+    assert "summary:" in proc.stdout
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_mujoco_vector_envs(script, workdir):
+    """Test a MuJoCo run with two envs, an episodic confounder and episodes that terminate early."""
+    name = f"hopper_{script}"
+    run_script(script, *TINY, "--env-id", "Hopper-v4", "--num-envs", "2", "--confounder", "episodic",
+               "--confounder-std", "0.3", "--eval-confounder", "iid", "--run-name", name, cwd=workdir)
+    summary = read_summary(workdir, name)
+    assert_eval_finite(summary)
+    assert summary["train"]["episodes"] > 2  # Hopper falls quickly under random actions
+    assert summary["eval"]["confounder"] == summary["eval"]["confounder"] | {"kind": "iid", "std": 0.3}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_same_seed_same_numbers(script, workdir):
+    """Test that the same seed and flags give identical summary numbers on CPU, and another seed does not."""
+    flags = [*TINY, "--env-id", "Pendulum-v1", "--confounder", "none", "--eval-confounder-std", "0.5",
+             "--eval-frequency", "0"]
+    for name, seed in (("rep_a", 3), ("rep_b", 3), ("rep_c", 4)):
+        run_script(script, *flags, "--seed", seed, "--run-name", f"{name}_{script}", cwd=workdir)
+    a, b, c = (read_summary(workdir, f"{n}_{script}") for n in ("rep_a", "rep_b", "rep_c"))
+    for key in ("clean", "confounded", "sweep"):
+        assert a["eval"][key] == b["eval"][key]
+    assert a["train"] == b["train"]
+    assert a["eval"]["clean"]["returns"] != c["eval"]["clean"]["returns"]
+    assert a["eval"]["confounder"]["kind"] == "iid" and a["eval"]["confounder"]["std"] == 0.5
+
+
+BAD_INPUT = [
+    (["--env-id", "NoSuchEnv-v9"], "is not a registered gymnasium environment"),
+    (["--env-id", "CartPole-v1"], "Discrete action space"),
+    (["--confounder-std", "-1"], "std must be a finite number >= 0"),
+    (["--confounder", "ar1", "--confounder-rho", "1.5"], r"|rho| < 1"),
+    (["--confounder", "laplace"], "kind must be one of"),
+    (["--total-timesteps", "1000", "--learning-starts", "1000"], "must be smaller than --total-timesteps"),
+    (["--eval-confounder-stds", "0.5", "-0.2"], "--eval-confounder-stds must be finite and >= 0"),
+]
+
+
+@pytest.mark.parametrize("flags, message", BAD_INPUT, ids=[m[:30] for _, m in BAD_INPUT])
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_bad_input_one_line_no_traceback(script, flags, message, workdir):
+    """Test that bad input exits non-zero with one clear line on stderr and no traceback."""
+    proc = run_script(script, "--env-id", "Pendulum-v1", *flags, cwd=workdir, check=False)
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert "Traceback" not in proc.stderr
