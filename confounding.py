@@ -368,9 +368,17 @@ def confounder_from_args(args, evaluation: bool = False) -> Confounder:
     return dataclasses.replace(train, kind=kind, **{f: v for f, v in pick.items() if v is not None})
 
 
-def check_args(args) -> None:
-    """Validates a script's parsed ``Args``; on bad input prints one line to stderr and exits with status 2."""
+def check_args(args, choices: dict | None = None, minimum: dict | None = None) -> None:
+    """Validates a script's parsed ``Args`` (the shared flags, plus a script's own ``choices`` {field: allowed
+    values} and ``minimum`` {field: least value}); on bad input prints one line to stderr and exits with status 2."""
     try:
+        for name, allowed in (choices or {}).items():
+            if getattr(args, name) not in allowed:
+                raise UsageError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}, "
+                                 f"got {getattr(args, name)!r}")
+        for name, least in (minimum or {}).items():
+            if getattr(args, name) < least:
+                raise UsageError(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
         _check_args(args)
     except (UsageError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

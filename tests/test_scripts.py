@@ -10,6 +10,8 @@ from conftest import TINY, assert_eval_finite, read_summary, run_script, scalar_
 SCRIPTS = {
     "sac_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss", "losses/alpha",
                                  "losses/alpha_loss", "losses/qf1_values"],
+    "dosac_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss", "losses/alpha",
+                                   "losses/alpha_loss", "losses/reconstructor_nll", "losses/causal_entropy"],
 }
 SHARED_TAGS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS",
                "eval/episodic_return_clean", "eval/episodic_return_confounded"]
@@ -70,11 +72,20 @@ BAD_INPUT = [
     (["--confounder", "laplace"], "kind must be one of"),
     (["--total-timesteps", "1000", "--learning-starts", "1000"], "must be smaller than --total-timesteps"),
     (["--eval-confounder-stds", "0.5", "-0.2"], "--eval-confounder-stds must be finite and >= 0"),
+    (["--env-id", "ConfoundedLQ-v0", "--confounder", "episodic"], "carries its own zero-mean AR(1) confounder"),
+]
+DOSAC_BAD_INPUT = [
+    (["--z-source", "prior"], "--z-source must be one of recon_self, recon_shuffled, buffer"),
+    (["--n-pseudo-past", "-1"], "--n-pseudo-past must be >= 0"),
+    (["--backdoor-action", "clipped"], "--backdoor-action must be one of nominal, executed"),
 ]
 
 
-@pytest.mark.parametrize("flags, message", BAD_INPUT, ids=[m[:30] for _, m in BAD_INPUT])
-@pytest.mark.parametrize("script", SCRIPTS)
+CASES = [(script, *case) for script in SCRIPTS for case in BAD_INPUT]
+CASES += [("dosac_continuous_action.py", *case) for case in DOSAC_BAD_INPUT]
+
+
+@pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
 def test_bad_input_one_line_no_traceback(script, flags, message, workdir):
     """Test that bad input exits non-zero with one clear line on stderr and no traceback."""
     proc = run_script(script, "--env-id", "Pendulum-v1", *flags, cwd=workdir, check=False)

@@ -1,0 +1,545 @@
+# DoSAC, designed from the paper's equations (../shared/paper/dosac.tex; no public code of the authors exists),
+# on this project's sac_continuous_action.py (itself CleanRL's SAC on gymnasium >= 1.1).
+"""DoSAC: Do-Calculus Soft Actor-Critic with Backdoor Adjustment (paper section 3, Algorithm 1, Lemma 1).
+
+Differs from ``sac_continuous_action.py`` in: a Backdoor Reconstructor p_phi(s_{t-1}, a_{t-1} | s_t), an
+Interventional Actor p_theta(a_t | s_t, s_{t-1}, a_{t-1}), actions drawn by Algorithm 1, log pi(a | do(s)) in the
+critic target, actor and alpha losses, a replay buffer that stores each transition's past, and the paper's
+hyper-parameters as defaults. ``--z-source`` chooses where the pseudo-past comes from: ``recon_self`` (the paper;
+the mixture then collapses to the observational policy, README "P1"), ``recon_shuffled`` or ``buffer`` (the
+marginal the backdoor formula asks for).
+
+    python dosac_continuous_action.py --env-id Hopper-v4 --total-timesteps 100000
+"""
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+import confounding
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, envs, confounder, replay sampling)"""
+    torch_deterministic: bool = True
+    """if toggled, sets `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled and a GPU is present, cuda is used"""
+    torch_threads: int = 1
+    """torch CPU threads; 1 is the safe default beside other busy processes (see README, Speed)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -e .[tracking]`)"""
+    wandb_project_name: str = "dosac"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of the agent performances (check out `videos` folder)"""
+    save_model: bool = False
+    """whether to save the model weights into `runs/{run_name}`"""
+    run_name: str | None = None
+    """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
+    progress: bool = True
+    """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
+
+    # Algorithm specific arguments
+    env_id: str = "Hopper-v4"
+    """the environment id of the task"""
+    total_timesteps: int = 1000000
+    """total environment steps of the experiments (all envs together)"""
+    num_envs: int = 1
+    """the number of parallel game environments (one gradient update per vector step)"""
+    buffer_size: int = int(1e6)
+    """the replay memory buffer size"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    tau: float = 0.005
+    """target smoothing coefficient"""
+    batch_size: int = 256
+    """the batch size of sample from the reply memory"""
+    learning_starts: int = 5000
+    """timestep to start learning (uniform random actions before)"""
+    policy_lr: float = 1e-3
+    """the learning rate of the policy network optimizer (paper Table 3; CleanRL's SAC uses 3e-4)"""
+    q_lr: float = 1e-3
+    """the learning rate of the Q network network optimizer (paper Table 3)"""
+    hidden_dim: int = 512
+    """width of the two hidden layers of actor, critics and reconstructor (paper Table 3; CleanRL's SAC uses 256)"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed)"""
+    target_network_frequency: int = 1  # Denis Yarats' implementation delays this by 2.
+    """the frequency of updates for the target nerworks"""
+    alpha: float = 0.2
+    """Entropy regularization coefficient."""
+    autotune: bool = True
+    """automatic tuning of the entropy coefficient"""
+
+    # DoSAC specific arguments
+    z_source: str = "recon_self"
+    """where the pseudo-past z = (s_{t-1}, a_{t-1}) comes from: recon_self (paper, z ~ p_phi(.|s)), recon_shuffled
+    (z ~ p_phi(.|s~), s~ another buffer state), buffer (the real past of random buffer rows)"""
+    n_pseudo_past: int = 0
+    """K: 0 is the paper's one-sample log pi(a|do(s)); K > 0 the (K+1)-sample semi-implicit bound"""
+    backdoor_action: str = "nominal"
+    """a_{t-1} stored in z: the agent's nominal action, or the executed a + u (the wrapper's info)"""
+    recon_lr: float = 1e-3
+    """the learning rate of the Backdoor Reconstructor's own optimizer (paper Table 3's learning rate)"""
+
+    # Confounder (confounding.py): the environment receives a + u
+    confounder: str = "iid"
+    """confounder kind during training: none, iid (the paper), ar1, episodic, ma, replace"""
+    confounder_mean: float = 0.0
+    """mean mu of u (paper: 0)"""
+    confounder_std: float = 1.0
+    """std sigma of u (paper: 1.0 for MuJoCo, 0.2 for LunarLander); for ma, the std of each draw"""
+    confounder_rho: float = 0.8
+    """lag-1 correlation of the ar1 confounder, |rho| < 1"""
+    confounder_clip: bool = True
+    """clip a + u to the action bounds"""
+    confounder_horizon: int = 0
+    """ma: the number H of past draws that enter u_t (H = 0 is iid)"""
+    confounder_ma_average: bool = False
+    """ma: average the H + 1 draws instead of summing them"""
+    confounder_shared: bool = False
+    """one scalar draw broadcast to every action dimension (Swamy et al. 2022)"""
+    confounder_prob: float = 0.0
+    """replace: probability alpha that the executed action is uniform in the box (Tessler et al. 2019)"""
+
+    # Evaluation (deterministic policy, raw returns, seeds disjoint from training's)
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    eval_frequency: int = 10000
+    """evaluate clean and confounded every this many steps (eval/... tags); 0 turns it off"""
+    eval_confounder: str | None = None
+    """kind of the confounded evaluation; default the training one (iid when training is clean)"""
+    eval_confounder_mean: float | None = None
+    """mean of the confounded evaluation; default the training one"""
+    eval_confounder_std: float | None = None
+    """std of the confounded evaluation; default the training one"""
+    eval_confounder_rho: float | None = None
+    """rho of the confounded evaluation; default the training one"""
+    eval_confounder_stds: tuple[float, ...] = ()
+    """stds of the final sensitivity sweep (paper Fig. 4: 0.3 0.6 ... 2.4 for MuJoCo)"""
+
+
+def make_env(env_id, seed, idx, capture_video, run_name, confounder):
+    def thunk():
+        if capture_video and idx == 0:
+            env = confounding.make(env_id, confounder, seed, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = confounding.make(env_id, confounder, seed)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+# ALGO LOGIC: initialize agent here:
+class SoftQNetwork(nn.Module):  # Q_psi(s, a), as in SAC
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        n_in = np.array(env.single_observation_space.shape).prod() + np.prod(env.single_action_space.shape)
+        self.fc1 = nn.Linear(n_in, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, 1)
+
+    def forward(self, x, a):
+        x = torch.cat([x, a], 1)
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        x = self.fc3(x)
+        return x
+
+
+LOG_STD_MAX = 2
+LOG_STD_MIN = -5
+
+
+def z_dim(env):
+    """Size of the pseudo-past z = (s_{t-1}, a_{t-1} / action_scale)."""
+    return int(np.prod(env.single_observation_space.shape) + np.prod(env.single_action_space.shape))
+
+
+class Reconstructor(nn.Module):
+    """Backdoor Reconstructor p_phi(s_{t-1}, a_{t-1} | s_t): a diagonal Gaussian over z (paper Eq. cond-dists)."""
+
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        self.fc1 = nn.Linear(np.array(env.single_observation_space.shape).prod(), hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc_mean = nn.Linear(hidden_dim, z_dim(env))
+        self.fc_logstd = nn.Linear(hidden_dim, z_dim(env))
+
+    def forward(self, x):
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        log_std = torch.tanh(self.fc_logstd(x))
+        return self.fc_mean(x), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+
+    def sample(self, x):
+        mean, log_std = self(x)
+        return mean + log_std.exp() * torch.randn_like(mean)
+
+    def nll(self, x, z, mask):
+        """Mean Gaussian NLL of the real past z over the rows with a past (mask 1); episode starts are left out."""
+        mean, log_std = self(x)
+        nll = -torch.distributions.Normal(mean, log_std.exp()).log_prob(z).sum(-1)
+        return (nll * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def mixture_log_prob(log_probs):
+    """log (1/(K+1)) sum_k p(a | s, z_k) from log_probs (K+1, B): the semi-implicit bound on log pi(a | do(s)),
+    exact as K -> infinity and above it in expectation for finite K (method notes, section 3)."""
+    return torch.logsumexp(log_probs, 0) - math.log(log_probs.shape[0])
+
+
+class InterventionalActor(nn.Module):
+    """Interventional Actor p_theta(a_t | s_t, s_{t-1}, a_{t-1}): CleanRL's tanh-Gaussian actor on [s, z]."""
+
+    def __init__(self, env, hidden_dim=256):
+        super().__init__()
+        self.fc1 = nn.Linear(np.array(env.single_observation_space.shape).prod() + z_dim(env), hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc_mean = nn.Linear(hidden_dim, np.prod(env.single_action_space.shape))
+        self.fc_logstd = nn.Linear(hidden_dim, np.prod(env.single_action_space.shape))
+        # action rescaling
+        high, low = env.single_action_space.high, env.single_action_space.low
+        self.register_buffer("action_scale", torch.tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
+
+    def forward(self, x, z):
+        x = torch.cat([x, z], -1)
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        mean = self.fc_mean(x)
+        log_std = self.fc_logstd(x)
+        log_std = torch.tanh(log_std)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
+        return mean, log_std
+
+    def get_action(self, x, z, extra_z=None):
+        """Alg. 1, second line: a ~ p_theta(. | s, z) for the drawn z (B, z_dim). Returns the action, log pi(a | do(s))
+        (B, 1) and the deterministic action. With extra_z (K, B, z_dim), K more draws of the same z source, the
+        log-density is the (K+1)-sample bound; without, the paper's one-sample log p_theta(a | s, z)."""
+        mean, log_std = self(x, z)
+        std = log_std.exp()
+        normal = torch.distributions.Normal(mean, std)
+        x_t = normal.rsample()  # for reparameterization trick (mean + std * N(0,1))
+        y_t = torch.tanh(x_t)
+        action = y_t * self.action_scale + self.action_bias
+        log_prob = normal.log_prob(x_t).sum(-1)  # (B,)
+        if extra_z is not None:
+            mean_k, log_std_k = self(x.expand(len(extra_z), *x.shape), extra_z)  # (K, B, act_dim)
+            log_prob_k = torch.distributions.Normal(mean_k, log_std_k.exp()).log_prob(x_t).sum(-1)  # (K, B)
+            log_prob = mixture_log_prob(torch.cat([log_prob[None], log_prob_k]))  # (B,)
+        # Enforcing Action Bound (the same for every z_k: it depends on x_t only)
+        log_prob = log_prob - torch.log(self.action_scale * (1 - y_t.pow(2)) + 1e-6).sum(-1)
+        log_prob = log_prob.unsqueeze(1)
+        mean = torch.tanh(mean) * self.action_scale + self.action_bias
+        return action, log_prob, mean
+
+
+class ReplayBuffer:
+    """Transitions with their past (s_{t-1}, a_{t-1}, has_prev) in preallocated arrays; uniform sampling from the
+    buffer's own seeded generator."""
+
+    def __init__(self, size, obs_dim, act_dim, device, seed):
+        self.prev_obs = np.zeros((size, obs_dim), dtype=np.float32)
+        self.prev_actions = np.zeros((size, act_dim), dtype=np.float32)
+        self.has_prev = np.zeros((size, 1), dtype=np.float32)
+        self.size, self.device, self.pos, self.full = size, device, 0, False
+        self.obs = np.zeros((size, obs_dim), dtype=np.float32)
+        self.next_obs = np.zeros((size, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((size, act_dim), dtype=np.float32)
+        self.rewards = np.zeros((size, 1), dtype=np.float32)
+        self.dones = np.zeros((size, 1), dtype=np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, obs, next_obs, actions, rewards, dones, prev_obs, prev_actions, has_prev):
+        for i in range(len(obs)):  # one row per env
+            self.prev_obs[self.pos], self.prev_actions[self.pos], self.has_prev[self.pos] = prev_obs[i], prev_actions[i], has_prev[i]
+            self.obs[self.pos], self.next_obs[self.pos], self.actions[self.pos] = obs[i], next_obs[i], actions[i]
+            self.rewards[self.pos], self.dones[self.pos] = rewards[i], dones[i]
+            self.pos = (self.pos + 1) % self.size
+            self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size):
+        idx = self.rng.integers(0, self.size if self.full else self.pos, size=batch_size)
+        return [torch.from_numpy(a[idx]).to(self.device) for a in (self.obs, self.actions, self.next_obs,
+                                                                  self.dones, self.rewards, self.prev_obs,
+                                                                  self.prev_actions, self.has_prev)]
+
+    def sample_obs(self, n):
+        """States of n random rows: draws of the state marginal p(s~) (z source recon_shuffled)."""
+        idx = self.rng.integers(0, self.size if self.full else self.pos, size=n)
+        return torch.from_numpy(self.obs[idx]).to(self.device)
+
+    def sample_past(self, n):
+        """The real past z = (s_{t-1}, a_{t-1}) of n random rows that have one: the empirical marginal p(z)."""
+        high = self.size if self.full else self.pos
+        if not self.has_prev[:high].any():
+            raise RuntimeError("the replay buffer holds no transition with a past yet")
+        idx = self.rng.integers(0, high, size=n)
+        while (redraw := self.has_prev[idx, 0] == 0).any():  # rejection: episode starts are a small fraction
+            idx[redraw] = self.rng.integers(0, high, size=int(redraw.sum()))
+        return torch.from_numpy(np.concatenate([self.prev_obs[idx], self.prev_actions[idx]], 1)).to(self.device)
+
+
+def sample_z(z_source, reconstructor, rb, obs, n):
+    """Alg. 1, first line: n pseudo-pasts per state, (n, B, z_dim), detached (phi learns from its NLL only)."""
+    batch = obs.shape[0]
+    if z_source == "buffer":
+        return rb.sample_past(n * batch).view(n, batch, -1)
+    # recon_self: z ~ p_phi(. | s), the paper's; recon_shuffled: z ~ p_phi(. | s~), s~ ~ p(s), i.e. z ~ p(z)
+    s = obs.expand(n, *obs.shape) if z_source == "recon_self" else rb.sample_obs(n * batch).view(n, batch, -1)
+    with torch.no_grad():
+        return reconstructor.sample(s)
+
+
+def next_past(obs, next_obs, backdoor_actions, terminations, truncations):
+    """The past (s_{t-1}, a_{t-1}, has_prev) of the next step's transitions, per env: this step's (s, a), or at an
+    episode start (SAME_STEP autoreset: next_obs is then s_0) the placeholder (s_0, 0) with has_prev = 0."""
+    start = np.logical_or(terminations, truncations)[:, None]
+    return (np.where(start, next_obs, obs), np.where(start, 0.0, backdoor_actions).astype(np.float32),
+            (~start[:, 0]).astype(np.float32))
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    confounding.check_args(args, choices={"z_source": ("recon_self", "recon_shuffled", "buffer"),
+                                          "backdoor_action": ("nominal", "executed")}, minimum={"n_pseudo_past": 0})
+    run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = f"runs/{run_name}"
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, monitor_gym=True, save_code=True)
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
+    confounder = confounding.confounder_from_args(args)
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    assert isinstance(envs.single_action_space, gym.spaces.Box), "only continuous action space is supported"
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    act_dim = int(np.prod(envs.single_action_space.shape))
+
+    actor = InterventionalActor(envs, args.hidden_dim).to(device)
+    reconstructor = Reconstructor(envs, args.hidden_dim).to(device)
+    qf1 = SoftQNetwork(envs, args.hidden_dim).to(device)
+    qf2 = SoftQNetwork(envs, args.hidden_dim).to(device)
+    qf1_target = SoftQNetwork(envs, args.hidden_dim).to(device)
+    qf2_target = SoftQNetwork(envs, args.hidden_dim).to(device)
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.policy_lr)
+    recon_optimizer = optim.Adam(list(reconstructor.parameters()), lr=args.recon_lr)
+
+    # Automatic entropy tuning
+    if args.autotune:
+        target_entropy = -torch.prod(torch.Tensor(envs.single_action_space.shape).to(device)).item()
+        log_alpha = torch.zeros(1, requires_grad=True, device=device)
+        alpha = log_alpha.exp().item()
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+    else:
+        alpha = args.alpha
+
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    action_bias, action_scale = (high + low) / 2.0, (high - low) / 2.0  # z holds actions in [-1, 1] units
+    K = args.n_pseudo_past
+
+    @torch.no_grad()
+    def policy(x):  # the deterministic action tanh(mean) with z at the reconstructor's mean, used by every evaluation
+        x = torch.as_tensor(x, dtype=torch.float32, device=device)
+        return actor.get_action(x, reconstructor(x)[0])[2].cpu().numpy()
+
+    start_time = time.time()
+    progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
+    eval_history, train_returns, learning_start_time = [], [], None
+    global_step, actor_loss, alpha_loss = 0, torch.tensor(float("nan")), torch.tensor(float("nan"))
+    causal_entropy = torch.tensor(float("nan"))
+
+    # TRY NOT TO MODIFY: start the game
+    obs, _ = envs.reset(seed=args.seed)
+    # the past at an episode start: (s_0, 0), masked (method notes, section 3)
+    prev_obs, prev_actions, has_prev = obs.copy(), np.zeros((args.num_envs, act_dim), np.float32), np.zeros(args.num_envs, np.float32)
+    for iteration in range(args.total_timesteps // args.num_envs):
+        global_step = iteration * args.num_envs
+        # ALGO LOGIC: put action logic here
+        if global_step < args.learning_starts:
+            actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
+        else:
+            b = torch.Tensor(obs).to(device)
+            actions, _, _ = actor.get_action(b, sample_z(args.z_source, reconstructor, rb, b, 1)[0])  # Alg. 1
+            actions = actions.detach().cpu().numpy()
+
+        # TRY NOT TO MODIFY: execute the game and log data.
+        next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            for i in np.flatnonzero(infos["final_info"]["_episode"]):
+                episodic_return = float(infos["final_info"]["episode"]["r"][i])
+                train_returns.append(episodic_return)
+                writer.add_scalar("charts/episodic_return", episodic_return, global_step)
+                writer.add_scalar("charts/episodic_length", infos["final_info"]["episode"]["l"][i], global_step)
+
+        # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation
+        real_next_obs = next_obs.copy()
+        if "_final_obs" in infos:
+            for idx in np.flatnonzero(infos["_final_obs"]):
+                real_next_obs[idx] = infos["final_obs"][idx]
+        rb.add(obs, real_next_obs, actions, rewards, terminations, prev_obs, prev_actions, has_prev)
+        backdoor_actions = actions
+        if args.backdoor_action == "executed" and "executed_action" in infos:
+            backdoor_actions = np.where(infos["_executed_action"][:, None], infos["executed_action"], actions)
+        prev_obs, prev_actions, has_prev = next_past(obs, next_obs, (backdoor_actions - action_bias) / action_scale,
+                                                     terminations, truncations)
+
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
+        obs = next_obs
+
+        # ALGO LOGIC: training.
+        if global_step >= args.learning_starts:
+            learning_start_time = learning_start_time or (time.time(), global_step)
+            b_obs, b_actions, b_next_obs, b_dones, b_rewards, b_prev_obs, b_prev_actions, b_has_prev = rb.sample(args.batch_size)
+            # Backdoor Reconstructor: masked NLL of the real past, its own optimizer
+            reconstructor_nll = reconstructor.nll(b_obs, torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev.view(-1))
+            recon_optimizer.zero_grad()
+            reconstructor_nll.backward()
+            recon_optimizer.step()
+
+            with torch.no_grad():
+                # target r + gamma (1 - d) [min Q'(s', a') - alpha log pi(a' | do(s'))], a' drawn by Alg. 1
+                z_next = sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1)
+                next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, z_next[0], z_next[1:] if K else None)
+                qf1_next_target = qf1_target(b_next_obs, next_state_actions)
+                qf2_next_target = qf2_target(b_next_obs, next_state_actions)
+                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
+                next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
+
+            qf1_a_values = qf1(b_obs, b_actions).view(-1)
+            qf2_a_values = qf2(b_obs, b_actions).view(-1)
+            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+            qf_loss = qf1_loss + qf2_loss
+
+            # optimize the model
+            q_optimizer.zero_grad()
+            qf_loss.backward()
+            q_optimizer.step()
+
+            if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
+                for _ in range(
+                    args.policy_frequency
+                ):  # compensate for the delay by doing 'actor_update_interval' instead of 1
+                    # Lemma 1: SAC's objective with pi(. | do(s)) in place of pi(. | s)
+                    z = sample_z(args.z_source, reconstructor, rb, b_obs, K + 1)
+                    pi, log_pi, _ = actor.get_action(b_obs, z[0], z[1:] if K else None)
+                    causal_entropy = -log_pi.detach().mean()
+                    qf1_pi = qf1(b_obs, pi)
+                    qf2_pi = qf2(b_obs, pi)
+                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+                    actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
+
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    actor_optimizer.step()
+
+                    if args.autotune:
+                        with torch.no_grad():
+                            _, log_pi, _ = actor.get_action(b_obs, z[0], z[1:] if K else None)
+                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
+
+                        a_optimizer.zero_grad()
+                        alpha_loss.backward()
+                        a_optimizer.step()
+                        alpha = log_alpha.exp().item()
+
+            # update the target networks
+            if iteration % args.target_network_frequency == 0:
+                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
+                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+
+            if iteration % 100 == 0:
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
+                writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
+                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
+                writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+                writer.add_scalar("losses/alpha", alpha, global_step)
+                writer.add_scalar("losses/reconstructor_nll", reconstructor_nll.item(), global_step)
+                writer.add_scalar("losses/causal_entropy", causal_entropy.item(), global_step)
+                writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+                if args.autotune:
+                    writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
+
+        if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
+            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history)
+        progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
+
+    global_step = args.total_timesteps // args.num_envs * args.num_envs
+    progress.close()
+    wall_time = time.time() - start_time
+    fields = {
+        "global_step": global_step,
+        "wall_time": wall_time,
+        "sps": global_step / wall_time,
+        "sps_learning": (global_step - learning_start_time[1]) / (time.time() - learning_start_time[0])
+        if learning_start_time else None,
+        "train": {"episodes": len(train_returns), "last_returns": train_returns[-10:],
+                  "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
+    }
+    # a late failure must not lose the run: weights first, then the evaluation, and the summary either way
+    if args.save_model:
+        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
+        torch.save((actor.state_dict(), qf1.state_dict(), qf2.state_dict(), reconstructor.state_dict()), model_path)
+        print(f"model saved to {model_path}")
+        fields["model_path"] = model_path
+    try:
+        fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
+        if args.env_id == confounding.LQ_ID:
+            fields["lq"] = confounding.lq_report(policy, args, envs)
+    finally:
+        path = confounding.write_summary(run_dir, args, **fields)
+        envs.close()
+        writer.close()
+    print(f"clean {fields['eval']['clean']['mean']:.1f}  confounded {fields['eval']['confounded']['mean']:.1f}  "
+          f"({global_step} steps, {fields['sps']:.0f} steps/s); summary: {path}")

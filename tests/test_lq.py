@@ -1,0 +1,90 @@
+"""The known-answer environment ConfoundedLQ-v0 and its closed-form oracle (method notes, section 5)."""
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import confounding
+from confounding import ConfoundedLQEnv
+
+
+def rollout_returns(k, rho, episodes, beta=1.0, sigma=0.5, sigma_w=0.0, seed=0):
+    """Episode returns of the linear policy a = -k s (a wide action box, so nothing is clipped)."""
+    env = gym.wrappers.TimeLimit(ConfoundedLQEnv(beta=beta, sigma=sigma, rho=rho, sigma_w=sigma_w, action_bound=1e3),
+                                 max_episode_steps=50)
+    returns = []
+    for i in range(episodes):
+        s, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            s, r, terminated, truncated, _ = env.step(-k * s)
+            total, done = total + r, terminated or truncated
+        returns.append(total)
+    return np.array(returns)
+
+
+@pytest.mark.parametrize("k, rho, sigma_w", [(1.0, 0.8, 0.0), (1.8, 0.8, 0.0), (1.8, -0.8, 0.0), (1.3, 0.5, 0.3)])
+def test_closed_form_episode_return_matches_monte_carlo(k, rho, sigma_w):
+    """Test that lq_return equals the mean return of a long Monte Carlo rollout within 4 standard errors."""
+    returns = rollout_returns(k, rho, 1500, sigma_w=sigma_w)
+    se = returns.std() / np.sqrt(len(returns))
+    assert abs(returns.mean() - confounding.lq_return(k, rho, sigma_w=sigma_w)) < 4 * se
+
+
+@pytest.mark.parametrize("k, rho, expected", [(1.0, 0.8, -0.25), (1.8, 0.8, -0.152), (1.8, 0.0, -0.694),
+                                              (1.8, -0.8, -3.16)])
+def test_stationary_reward_table(k, rho, expected):
+    """Test the stationary per-step rewards of the method notes' table (beta 1, sigma 0.5, sigma_w 0)."""
+    assert confounding.lq_stationary_reward(k, rho) == pytest.approx(expected, abs=0.005)
+
+
+@pytest.mark.parametrize("rho, beta", [(0.5, 1.0), (0.8, 1.0), (0.8, 2.0), (-0.5, 1.0)])
+def test_k_obs_deterministic_case(rho, beta):
+    """Test that with sigma_w = 0 and a deterministic policy k_obs = (1 + rho) / beta."""
+    assert confounding.lq_k_obs(rho, beta=beta) == pytest.approx((1 + rho) / beta, abs=1e-6)
+
+
+def test_k_obs_with_process_noise():
+    """Test the method notes' values with sigma_w = 0.3: 1.351 at rho = 0.5 and 1.529 at rho = 0.8."""
+    assert confounding.lq_k_obs(0.5, sigma_w=0.3) == pytest.approx(1.351, abs=1e-3)
+    assert confounding.lq_k_obs(0.8, sigma_w=0.3) == pytest.approx(1.529, abs=1e-3)
+
+
+def test_data_slope_measured_by_env_matches_closed_form():
+    """Test that the slope c of u on s that the env measures on its own data is lq_slope's (rho / beta at k_obs)
+    in the stationary regime (one long run without resets: 50-step episodes from s_0 ~ N(0, 1) give less)."""
+    env = ConfoundedLQEnv(rho=0.8, sigma=0.5, action_bound=1e3)
+    s, _ = env.reset(seed=0)
+    for _ in range(60000):
+        s = env.step(-1.8 * s)[0]
+    assert env.data_slope == pytest.approx(confounding.lq_slope(1.8, 0.8), abs=0.03)
+    assert confounding.lq_slope(1.8, 0.8) == pytest.approx(0.8, abs=1e-9)
+
+
+def test_lambda_index():
+    """Test that lambda is 0 at k_do, 1 at k_obs and nan when they coincide."""
+    assert confounding.lq_lambda(1.0, 1.0, 1.8) == 0.0
+    assert confounding.lq_lambda(1.8, 1.0, 1.8) == pytest.approx(1.0)
+    assert np.isnan(confounding.lq_lambda(1.2, 1.0, 1.0))
+
+
+def test_u_only_in_info_and_check_env():
+    """Test that the observation is the state alone, u is reported in info, and gymnasium's checker passes."""
+    env = gym.make("ConfoundedLQ-v0", rho=0.5, sigma=0.5)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (1,)
+    obs2, _, _, _, info = env.step(np.zeros(1, np.float32))
+    assert info["u"].shape == (1,)
+    np.testing.assert_allclose(obs2, obs + info["u"], rtol=1e-5)  # beta = 1, a = 0, sigma_w = 0
+    check_env(ConfoundedLQEnv(rho=0.5), skip_render_check=True)
+
+
+def test_make_maps_confounder_flags_onto_the_env():
+    """Test that confounding.make gives ConfoundedLQ its own AR(1) from the flags, and refuses other kinds."""
+    env = confounding.make("ConfoundedLQ-v0", confounding.Confounder("ar1", std=0.3, rho=0.6))
+    assert (env.unwrapped.rho, env.unwrapped.sigma) == (0.6, 0.3)
+    assert env.unwrapped.sigma == 0.3 and not isinstance(env, confounding.ConfoundedAction)
+    assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("none")).unwrapped.sigma == 0.0
+    assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("iid", rho=0.6)).unwrapped.rho == 0.0
+    with pytest.raises(ValueError, match="carries its own zero-mean AR"):
+        confounding.make("ConfoundedLQ-v0", confounding.Confounder("episodic"))
