@@ -364,7 +364,7 @@ def confounder_from_args(args, evaluation: bool = False) -> Confounder:
     if not evaluation:
         return train
     kind = args.eval_confounder or ("iid" if train.kind == "none" else train.kind)
-    pick = {f: getattr(args, f"eval_confounder_{f}") for f in ("mean", "std", "rho")}
+    pick = {f: getattr(args, f"eval_confounder_{f}") for f in ("mean", "std", "rho", "horizon", "prob")}
     return dataclasses.replace(train, kind=kind, **{f: v for f, v in pick.items() if v is not None})
 
 
@@ -400,6 +400,12 @@ def _check_args(args) -> None:
                          f"({args.total_timesteps}), or no gradient update ever runs")
     if any(s < 0 or not math.isfinite(s) for s in args.eval_confounder_stds):
         raise UsageError(f"--eval-confounder-stds must be finite and >= 0, got {list(args.eval_confounder_stds)}")
+    if any(h < 0 for h in args.eval_confounder_horizons):
+        raise UsageError(f"--eval-confounder-horizons must be >= 0, got {list(args.eval_confounder_horizons)}")
+    if any(not 0 <= p <= 1 for p in args.eval_confounder_probs):
+        raise UsageError(f"--eval-confounder-probs must lie in [0, 1], got {list(args.eval_confounder_probs)}")
+    if args.env_id == LQ_ID and (args.eval_confounder_horizons or args.eval_confounder_probs):
+        raise UsageError(f"{LQ_ID} carries its own AR(1) confounder: sweep it with --eval-confounder-stds only")
     try:
         env = gym.make(args.env_id)
     except gym.error.Error as e:
@@ -460,20 +466,31 @@ def periodic_evaluation(policy: Policy, args, writer, global_step: int, history:
     history.append(point)
 
 
+def _describe(confounder: Confounder) -> dict:
+    return dataclasses.asdict(confounder) | {"marginal_std": confounder.marginal_std}
+
+
 def final_evaluation(policy: Policy, args, **kwargs) -> dict:
     """The evaluation protocol at the end of a run: ``clean``, ``confounded`` (the evaluation confounder) and the
-    sensitivity ``sweep`` (the evaluation confounder at each of ``--eval-confounder-stds``; the paper's Fig. 4)."""
+    sensitivity sweeps: ``sweep`` (the evaluation confounder at each of ``--eval-confounder-stds``; the paper's
+    Fig. 4), ``sweep_horizon`` (kind ma at each of ``--eval-confounder-horizons``) and ``sweep_prob`` (kind replace
+    at each of ``--eval-confounder-probs``). Each entry names its value as ``confounder_{std,horizon,prob}``."""
     confounder = confounder_from_args(args, evaluation=True)
     out = {
         "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed, **kwargs),
         "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, **kwargs),
-        "confounder": dataclasses.asdict(confounder) | {"marginal_std": confounder.marginal_std},
-        "sweep": [],
+        "confounder": _describe(confounder),
+        "train_confounder": _describe(confounder_from_args(args)),
     }
-    for std in args.eval_confounder_stds:
-        swept = dataclasses.replace(confounder, std=float(std))
-        out["sweep"].append({"confounder_std": float(std), **evaluate(policy, args.env_id, swept, args.eval_episodes,
-                                                           args.seed, **kwargs)})
+    sweeps = (("sweep", "std", confounder.kind, args.eval_confounder_stds),
+              ("sweep_horizon", "horizon", "ma", args.eval_confounder_horizons),
+              ("sweep_prob", "prob", "replace", args.eval_confounder_probs))
+    for key, field, kind, values in sweeps:
+        out[key] = []
+        for value in values:
+            swept = dataclasses.replace(confounder, kind=kind, **{field: value})
+            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed, **kwargs)
+            out[key].append({f"confounder_{field}": value, "marginal_std": swept.marginal_std, **result})
     return out
 
 

@@ -117,8 +117,16 @@ class Args:
     """std of the confounded evaluation; default the training one"""
     eval_confounder_rho: float | None = None
     """rho of the confounded evaluation; default the training one"""
+    eval_confounder_horizon: int | None = None
+    """ma horizon H of the confounded evaluation; default the training one"""
+    eval_confounder_prob: float | None = None
+    """replace probability alpha of the confounded evaluation; default the training one"""
     eval_confounder_stds: tuple[float, ...] = ()
     """stds of the final sensitivity sweep (paper Fig. 4: 0.3 0.6 ... 2.4 for MuJoCo)"""
+    eval_confounder_horizons: tuple[int, ...] = ()
+    """ma horizons H of a final sweep (kind ma, the other parameters of the confounded evaluation)"""
+    eval_confounder_probs: tuple[float, ...] = ()
+    """replace probabilities alpha of a final sweep (kind replace; Tessler et al.'s robustness control)"""
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder):

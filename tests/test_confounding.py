@@ -165,3 +165,46 @@ def test_make_applies_confounder_and_is_reproducible():
 
     np.testing.assert_array_equal(rollout(), rollout())
     assert not isinstance(confounding.make("Pendulum-v1", confounding.Confounder("none")), ConfoundedAction)
+
+
+@pytest.mark.parametrize("horizon, average", [(0, False), (3, False), (3, True), (6, True)])
+def test_ma_autocorrelation_and_marginal(horizon, average):
+    """Test that MA(H) has lag-k autocorrelation (H + 1 - k) / (H + 1) for k <= H, near 0 beyond, and the stated
+    marginal std (sqrt(H + 1) sigma summed, sigma / sqrt(H + 1) averaged)."""
+    kw = dict(kind="ma", std=0.5, horizon=horizon, ma_average=average)
+    u, ep = collect_u(60000, episode_length=60000, **kw)
+    np.testing.assert_allclose(u.std(0), confounding.Confounder(**kw).marginal_std, rtol=0.04)
+    for k in range(1, horizon + 3):
+        expected = max(horizon + 1 - k, 0) / (horizon + 1)
+        assert abs(lag_corr(u[:, 0], k) - expected) < 0.03, (k, lag_corr(u[:, 0], k), expected)
+
+
+@pytest.mark.parametrize("kind", ["iid", "ar1", "episodic", "ma"])
+def test_shared_draw_equal_across_dimensions(kind):
+    """Test that --confounder-shared broadcasts one scalar draw to every action dimension."""
+    u, _ = collect_u(500, kind=kind, std=1.0, rho=0.5, horizon=2, shared=True)
+    np.testing.assert_array_equal(u[:, 0], u[:, 1])
+    assert u[:, 0].std() > 0.3
+    independent, _ = collect_u(500, kind=kind, std=1.0, rho=0.5, horizon=2)
+    assert not np.array_equal(independent[:, 0], independent[:, 1])
+
+
+@pytest.mark.parametrize("prob", [0.0, 0.2, 0.7, 1.0])
+def test_replace_frequency_and_box(prob):
+    """Test that replace swaps the action for a uniform draw in the box at frequency alpha, and only in the box."""
+    env = ConfoundedAction(RecordingEnv(bound=2.0), kind="replace", prob=prob, seed=0)
+    env.reset(seed=0)
+    nominal = np.array([0.5, -0.5])
+    sent = np.array([env.step(nominal)[-1]["executed_action"] for _ in range(5000)])
+    replaced = np.any(sent != nominal, axis=1)
+    assert abs(replaced.mean() - prob) < 4 * np.sqrt(prob * (1 - prob) / 5000) + 1e-9
+    assert np.all(np.abs(sent) <= 2.0)
+    if prob > 0.5:  # uniform in the box: mean 0, std 2 / sqrt(3)
+        np.testing.assert_allclose(sent[replaced].std(0), 2 / np.sqrt(3), rtol=0.05)
+
+
+@pytest.mark.parametrize("kind", ["ma", "replace"])
+def test_check_env_passes_on_new_kinds(kind):
+    """Test gymnasium's env checker on the ma and replace kinds."""
+    check_env(ConfoundedAction(gym.make("Pendulum-v1").unwrapped, kind=kind, horizon=2, prob=0.3, seed=0),
+              skip_render_check=True)

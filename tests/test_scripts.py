@@ -64,6 +64,23 @@ def test_same_seed_same_numbers(script, workdir):
     assert a["eval"]["confounder"]["kind"] == "iid" and a["eval"]["confounder"]["std"] == 0.5
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_confounder_family_flags_and_sweeps(script, workdir):
+    """Test that ma (shared, averaged) training, a replace evaluation and the horizon and prob sweeps run end to end."""
+    name = f"family_{script}"
+    run_script(script, *TINY, "--env-id", "Pendulum-v1", "--confounder", "ma", "--confounder-horizon", "2",
+               "--confounder-ma-average", "--confounder-shared", "--eval-confounder", "replace",
+               "--eval-confounder-prob", "0.2", "--eval-confounder-horizons", "0", "3", "--eval-confounder-probs",
+               "0.1", "0.5", "--eval-frequency", "0", "--run-name", name, cwd=workdir)
+    ev = read_summary(workdir, name)["eval"]
+    assert ev["train_confounder"]["kind"] == "ma" and ev["train_confounder"]["shared"]
+    assert ev["train_confounder"]["marginal_std"] == pytest.approx(1 / 3**0.5)
+    assert ev["confounder"]["kind"] == "replace" and ev["confounder"]["prob"] == 0.2
+    assert [p["confounder_horizon"] for p in ev["sweep_horizon"]] == [0, 3]
+    assert [p["confounder_prob"] for p in ev["sweep_prob"]] == [0.1, 0.5]
+    assert all(math.isfinite(p["mean"]) for p in ev["sweep_horizon"] + ev["sweep_prob"] + ev["sweep"])
+
+
 BAD_INPUT = [
     (["--env-id", "NoSuchEnv-v9"], "is not a registered gymnasium environment"),
     (["--env-id", "CartPole-v1"], "Discrete action space"),
@@ -73,6 +90,9 @@ BAD_INPUT = [
     (["--total-timesteps", "1000", "--learning-starts", "1000"], "must be smaller than --total-timesteps"),
     (["--eval-confounder-stds", "0.5", "-0.2"], "--eval-confounder-stds must be finite and >= 0"),
     (["--env-id", "ConfoundedLQ-v0", "--confounder", "episodic"], "carries its own zero-mean AR(1) confounder"),
+    (["--confounder", "ma", "--confounder-horizon", "-1"], "horizon H must be >= 0"),
+    (["--confounder", "replace", "--confounder-prob", "1.5"], "prob (alpha) must lie in [0, 1]"),
+    (["--eval-confounder-probs", "0.5", "2"], "--eval-confounder-probs must lie in [0, 1]"),
 ]
 DOSAC_BAD_INPUT = [
     (["--z-source", "prior"], "--z-source must be one of recon_self, recon_shuffled, buffer"),
