@@ -227,8 +227,8 @@ class ConfoundedLQEnv(gym.Env):
     Under do(s) the best linear gain is ``k_do = 1 / beta`` (a = -k s) whatever rho; a learner that takes replay
     data as unconfounded drifts to ``k_obs = 1 / beta + c``, c the slope of u_t on s_t in its data (``lq_k_obs``).
     The nominal action is clipped to the box; the confounder is added unclipped so the closed forms stay exact.
-    The env keeps running sums of s_t u_t and s_t^2 over all its steps, so the slope c of the data it generated
-    can be read off (``data_slope``).
+    The env keeps s_t u_t and s_t^2 of its last ``moment_window`` steps, so the slope c of the data the current
+    policy generates can be read off (``data_slope``), without the random warm-up of a long-finished past.
 
     Example:
         >>> import gymnasium as gym
@@ -241,7 +241,7 @@ class ConfoundedLQEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, beta: float = 1.0, sigma: float = 0.5, rho: float = 0.8, sigma_w: float = 0.0, dim: int = 1,
-                 action_bound: float = 3.0, render_mode: str | None = None):
+                 action_bound: float = 3.0, moment_window: int = 5000, render_mode: str | None = None):
         if not abs(rho) < 1:
             raise ValueError(f"ConfoundedLQ rho must satisfy |rho| < 1, got {rho}")
         if sigma < 0 or sigma_w < 0:
@@ -254,7 +254,8 @@ class ConfoundedLQEnv(gym.Env):
         self.render_mode = render_mode
         self.s = np.zeros(dim)
         self.u = np.zeros(dim)
-        self.moments = np.zeros(3)  # sum s_t u_t, sum s_t^2, count (all steps since construction)
+        self._moments = np.zeros((moment_window, 2))  # ring of (s_t . u_t, s_t . s_t), the last moment_window steps
+        self._steps = 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -265,7 +266,8 @@ class ConfoundedLQEnv(gym.Env):
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low, self.action_space.high)
         u = self.u
-        self.moments += (float(self.s @ u), float(self.s @ self.s), self.s.size)
+        self._moments[self._steps % len(self._moments)] = (float(self.s @ u), float(self.s @ self.s))
+        self._steps += 1
         self.s = self.s + self.beta * (a + u) + self.sigma_w * self.np_random.normal(size=self.s.shape)
         reward = -float(self.s @ self.s)
         eps = self.np_random.normal(size=u.shape)
@@ -273,9 +275,14 @@ class ConfoundedLQEnv(gym.Env):
         return self.s.astype(np.float32), reward, False, False, {"u": u.copy(), "executed_action": a + u}
 
     @property
+    def moments(self) -> np.ndarray:
+        """(sum s_t u_t, sum s_t^2) over the last ``moment_window`` steps."""
+        return self._moments.sum(0)
+
+    @property
     def data_slope(self) -> float:
-        """The least-squares slope c of u_t on s_t over every step this env has taken (nan before any)."""
-        su, ss, _ = self.moments
+        """The least-squares slope c of u_t on s_t over the last ``moment_window`` steps (nan before any)."""
+        su, ss = self.moments
         return su / ss if ss > 0 else float("nan")
 
 
@@ -497,7 +504,8 @@ def final_evaluation(policy: Policy, args, **kwargs) -> dict:
 def lq_report(policy: Policy, args, envs) -> dict:
     """For a run on ConfoundedLQ-v0: the learned gain k_hat (slope of the deterministic action over a state grid),
     k_do, k_obs = 1/beta + c with c measured on the training data, lambda, and the evaluation returns clean, at
-    rho and at -rho next to their closed-form values for gain k_hat."""
+    rho and at -rho next to their closed-form values for gain k_hat. c pools the training envs' last
+    ``moment_window`` steps each (``ConfoundedLQEnv``)."""
     lq = envs.envs[0].unwrapped
     beta, sigma, rho = lq.beta, lq.sigma, lq.rho
     grid = np.linspace(-1.0, 1.0, 21, dtype=np.float32)[:, None]

@@ -53,12 +53,24 @@ def test_k_obs_with_process_noise():
 def test_data_slope_measured_by_env_matches_closed_form():
     """Test that the slope c of u on s that the env measures on its own data is lq_slope's (rho / beta at k_obs)
     in the stationary regime (one long run without resets: 50-step episodes from s_0 ~ N(0, 1) give less)."""
-    env = ConfoundedLQEnv(rho=0.8, sigma=0.5, action_bound=1e3)
+    env = ConfoundedLQEnv(rho=0.8, sigma=0.5, action_bound=1e3, moment_window=60000)
     s, _ = env.reset(seed=0)
     for _ in range(60000):
         s = env.step(-1.8 * s)[0]
     assert env.data_slope == pytest.approx(confounding.lq_slope(1.8, 0.8), abs=0.03)
     assert confounding.lq_slope(1.8, 0.8) == pytest.approx(0.8, abs=1e-9)
+
+
+def test_data_slope_forgets_beyond_its_window():
+    """Test that the measured slope covers the last moment_window steps only (not a random warm-up before)."""
+    env = ConfoundedLQEnv(rho=0.8, sigma=0.5, action_bound=1e3, moment_window=1000)
+    s, _ = env.reset(seed=0)
+    for _ in range(3000):  # a warm-up of large random actions: a wide state with no relation to u
+        s = env.step(env.np_random.uniform(-30, 30, size=1))[0]
+    s, _ = env.reset()  # moments persist across resets
+    for _ in range(1000):
+        s = env.step(-1.8 * s)[0]
+    assert env.data_slope == pytest.approx(0.8, abs=0.1)
 
 
 def test_lambda_index():
