@@ -345,7 +345,8 @@ def lq_lambda(k_hat, k_do, k_obs) -> float:
 
 
 def make(env_id: str, confounder: Confounder, seed: int | None = None, **kwargs) -> gym.Env:
-    """``gym.make(env_id)`` with the confounder applied: the wrapper, or on ConfoundedLQ-v0 its own AR(1) inside."""
+    """``gym.make(env_id, **kwargs)`` with the confounder applied: the wrapper, or on ConfoundedLQ-v0 its own AR(1)
+    inside."""
     if env_id == LQ_ID:
         if confounder.kind not in ("none", "iid", "ar1") or confounder.mean != 0.0 or confounder.shared:
             raise ValueError(f"{LQ_ID} carries its own zero-mean AR(1) confounder: use --confounder none, iid or ar1 "
@@ -375,10 +376,15 @@ def confounder_from_args(args, evaluation: bool = False) -> Confounder:
     return dataclasses.replace(train, kind=kind, **{f: v for f, v in pick.items() if v is not None})
 
 
-def check_args(args, choices: dict | None = None, minimum: dict | None = None) -> None:
+def check_args(args, choices: dict | None = None, minimum: dict | None = None,
+               require: list[tuple[bool, str]] = ()) -> None:
     """Validates a script's parsed ``Args`` (the shared flags, plus a script's own ``choices`` {field: allowed
-    values} and ``minimum`` {field: least value}); on bad input prints one line to stderr and exits with status 2."""
+    values}, ``minimum`` {field: least value} and ``require`` [(condition, message if it fails)]); on bad input
+    prints one line to stderr and exits with status 2."""
     try:
+        for ok, message in require:
+            if not ok:
+                raise UsageError(message)
         for name, allowed in (choices or {}).items():
             if getattr(args, name) not in allowed:
                 raise UsageError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}, "
@@ -439,21 +445,19 @@ Policy = Callable[[np.ndarray], np.ndarray]
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's, the same for every method
 
 
-def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int,
-             obs_transform: Callable[[np.ndarray], np.ndarray] | None = None) -> dict:
+def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int) -> dict:
     """Runs ``episodes`` episodes of ``policy`` on ``env_id`` under ``confounder`` and returns their raw returns.
 
     Episode i is reset with seed ``seed + EVAL_SEED_OFFSET + i`` (the confounder too), so clean and confounded
-    evaluations of one run start from the same states. ``obs_transform`` maps raw observations to the policy's
-    input (frozen normalisation statistics for PPO); returns are always the environment's own rewards.
+    evaluations of one run start from the same states. The policy sees raw observations (a PPO policy normalises
+    them with its frozen training statistics) and the returns are the environment's own rewards.
     """
     env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder))
     returns, lengths = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
         while True:
-            x = obs_transform(obs[None]) if obs_transform is not None else obs[None]
-            obs, _, terminated, truncated, info = env.step(policy(x)[0])
+            obs, _, terminated, truncated, info = env.step(policy(obs[None])[0])
             if terminated or truncated:
                 returns.append(float(info["episode"]["r"]))
                 lengths.append(int(info["episode"]["l"]))
@@ -462,12 +466,12 @@ def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int,
     return {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "returns": returns, "lengths": lengths}
 
 
-def periodic_evaluation(policy: Policy, args, writer, global_step: int, history: list, **kwargs) -> None:
+def periodic_evaluation(policy: Policy, args, writer, global_step: int, history: list) -> None:
     """Evaluates clean and confounded, logs ``eval/episodic_return_clean`` and ``eval/episodic_return_confounded``
     (the paper's Fig. 3, middle and bottom rows) and appends both means to ``history``."""
     point = {"step": int(global_step)}
     for name, confounder in (("clean", Confounder("none")), ("confounded", confounder_from_args(args, True))):
-        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, **kwargs)
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
         writer.add_scalar(f"eval/episodic_return_{name}", result["mean"], global_step)
         point[name] = result["mean"]
     history.append(point)
@@ -477,15 +481,15 @@ def _describe(confounder: Confounder) -> dict:
     return dataclasses.asdict(confounder) | {"marginal_std": confounder.marginal_std}
 
 
-def final_evaluation(policy: Policy, args, **kwargs) -> dict:
+def final_evaluation(policy: Policy, args) -> dict:
     """The evaluation protocol at the end of a run: ``clean``, ``confounded`` (the evaluation confounder) and the
     sensitivity sweeps: ``sweep`` (the evaluation confounder at each of ``--eval-confounder-stds``; the paper's
     Fig. 4), ``sweep_horizon`` (kind ma at each of ``--eval-confounder-horizons``) and ``sweep_prob`` (kind replace
     at each of ``--eval-confounder-probs``). Each entry names its value as ``confounder_{std,horizon,prob}``."""
     confounder = confounder_from_args(args, evaluation=True)
     out = {
-        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed, **kwargs),
-        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, **kwargs),
+        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed),
+        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed),
         "confounder": _describe(confounder),
         "train_confounder": _describe(confounder_from_args(args)),
     }
@@ -496,7 +500,7 @@ def final_evaluation(policy: Policy, args, **kwargs) -> dict:
         out[key] = []
         for value in values:
             swept = dataclasses.replace(confounder, kind=kind, **{field: value})
-            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed, **kwargs)
+            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed)
             out[key].append({f"confounder_{field}": value, "marginal_std": swept.marginal_std, **result})
     return out
 

@@ -225,6 +225,14 @@ class ReplayBuffer:
                                                                   self.dones, self.rewards)]
 
 
+def final_observations(next_obs, infos):
+    """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
+    real_next_obs = next_obs.copy()
+    for idx in np.flatnonzero(infos.get("_final_obs", ())):
+        real_next_obs[idx] = infos["final_obs"][idx]
+    return real_next_obs
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     confounding.check_args(args)
@@ -312,11 +320,8 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/episodic_return", episodic_return, global_step)
                 writer.add_scalar("charts/episodic_length", infos["final_info"]["episode"]["l"][i], global_step)
 
-        # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation
-        real_next_obs = next_obs.copy()
-        if "_final_obs" in infos:
-            for idx in np.flatnonzero(infos["_final_obs"]):
-                real_next_obs[idx] = infos["final_obs"][idx]
+        # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation (done = terminations)
+        real_next_obs = final_observations(next_obs, infos)
         rb.add(obs, real_next_obs, actions, rewards, terminations)
 
         # TRY NOT TO MODIFY: CRUCIAL step easy to overlook

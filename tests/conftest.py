@@ -12,9 +12,20 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 # tiny budgets that still reach every code path: random phase, updates, delayed actor steps, the logging branch
-# (every 100 iterations), periodic and final evaluation, the sweep; Pendulum's 200-step episodes end in truncation
-TINY = ["--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--hidden-dim", "32",
-        "--eval-frequency", "250", "--eval-episodes", "2", "--eval-confounder-stds", "0.3", "1.2", "--buffer-size", "1000"]
+# (every 100 iterations off-policy, every rollout on-policy), periodic and final evaluation, the sweep;
+# Pendulum's 200-step episodes end in truncations, which must bootstrap
+EVAL_TINY = ["--eval-frequency", "250", "--eval-episodes", "2", "--eval-confounder-stds", "0.3", "1.2"]
+OFF_POLICY_TINY = ["--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--buffer-size", "1000"]
+ON_POLICY_TINY = ["--total-timesteps", "512", "--num-steps", "128", "--num-minibatches", "4", "--update-epochs", "2"]
+TINY = [*OFF_POLICY_TINY, "--hidden-dim", "32", *EVAL_TINY]  # SAC and DoSAC
+TINY_FLAGS = {
+    "sac_continuous_action.py": TINY,
+    "dosac_continuous_action.py": TINY,
+    "td3_continuous_action.py": [*OFF_POLICY_TINY, *EVAL_TINY],
+    "ddpg_continuous_action.py": [*OFF_POLICY_TINY, *EVAL_TINY],
+    "ppo_continuous_action.py": [*ON_POLICY_TINY, *EVAL_TINY],
+    "rpo_continuous_action.py": [*ON_POLICY_TINY, *EVAL_TINY],
+}
 
 
 def run_script(script, *flags, cwd, check=True, timeout=600):

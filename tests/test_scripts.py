@@ -4,14 +4,20 @@ from pathlib import Path
 
 import pytest
 
-from conftest import TINY, assert_eval_finite, read_summary, run_script, scalar_tags
+from conftest import TINY_FLAGS, assert_eval_finite, read_summary, run_script, scalar_tags
 
 # script -> TensorBoard tags only that script writes (beyond the shared ones checked for all)
+SAC_TAGS = ["losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss", "losses/alpha", "losses/alpha_loss",
+            "losses/qf1_values"]
+PPO_TAGS = ["charts/learning_rate", "losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl",
+            "losses/old_approx_kl", "losses/clipfrac", "losses/explained_variance"]
 SCRIPTS = {
-    "sac_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss", "losses/alpha",
-                                 "losses/alpha_loss", "losses/qf1_values"],
-    "dosac_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/actor_loss", "losses/alpha",
-                                   "losses/alpha_loss", "losses/reconstructor_nll", "losses/causal_entropy"],
+    "sac_continuous_action.py": SAC_TAGS,
+    "dosac_continuous_action.py": SAC_TAGS + ["losses/reconstructor_nll", "losses/causal_entropy"],
+    "td3_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/qf1_values", "losses/actor_loss"],
+    "ddpg_continuous_action.py": ["losses/qf1_loss", "losses/qf1_values", "losses/actor_loss"],
+    "ppo_continuous_action.py": PPO_TAGS,
+    "rpo_continuous_action.py": PPO_TAGS,
 }
 SHARED_TAGS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS",
                "eval/episodic_return_clean", "eval/episodic_return_confounded"]
@@ -21,12 +27,13 @@ SHARED_TAGS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS",
 def test_smoke_reaches_every_path(script, workdir):
     """Test that a tiny run updates, logs, evaluates periodically and at the end, sweeps, saves, and writes finite numbers."""
     name = f"smoke_{script}"
-    proc = run_script(script, *TINY, "--env-id", "Pendulum-v1", "--confounder", "ar1", "--no-confounder-clip",
-                      "--save-model", "--run-name", name, cwd=workdir)
+    proc = run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "ar1",
+                      "--no-confounder-clip", "--save-model", "--run-name", name, cwd=workdir)
     summary = read_summary(workdir, name)
     assert_eval_finite(summary)
-    assert summary["global_step"] == 500
-    assert [p["step"] for p in summary["eval"]["periodic"]] == [250, 500]
+    assert summary["global_step"] in (500, 512)  # off-policy / on-policy (whole rollouts of 128)
+    steps = [p["step"] for p in summary["eval"]["periodic"]]
+    assert len(steps) == 2 and steps[-1] == summary["global_step"]
     assert summary["train"]["episodes"] == 2 and all(math.isfinite(r) for r in summary["train"]["last_returns"])
     assert summary["eval"]["confounder"]["kind"] == "ar1"
     assert Path(summary["model_path"]).is_absolute() or (workdir / summary["model_path"]).is_file()
@@ -41,7 +48,7 @@ def test_smoke_reaches_every_path(script, workdir):
 def test_mujoco_vector_envs(script, workdir):
     """Test a MuJoCo run with two envs, an episodic confounder and episodes that terminate early."""
     name = f"hopper_{script}"
-    run_script(script, *TINY, "--env-id", "Hopper-v4", "--num-envs", "2", "--confounder", "episodic",
+    run_script(script, *TINY_FLAGS[script], "--env-id", "Hopper-v4", "--num-envs", "2", "--confounder", "episodic",
                "--confounder-std", "0.3", "--eval-confounder", "iid", "--run-name", name, cwd=workdir)
     summary = read_summary(workdir, name)
     assert_eval_finite(summary)
@@ -52,7 +59,7 @@ def test_mujoco_vector_envs(script, workdir):
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_same_seed_same_numbers(script, workdir):
     """Test that the same seed and flags give identical summary numbers on CPU, and another seed does not."""
-    flags = [*TINY, "--env-id", "Pendulum-v1", "--confounder", "none", "--eval-confounder-std", "0.5",
+    flags = [*TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "none", "--eval-confounder-std", "0.5",
              "--eval-frequency", "0"]
     for name, seed in (("rep_a", 3), ("rep_b", 3), ("rep_c", 4)):
         run_script(script, *flags, "--seed", seed, "--run-name", f"{name}_{script}", cwd=workdir)
@@ -68,7 +75,7 @@ def test_same_seed_same_numbers(script, workdir):
 def test_confounder_family_flags_and_sweeps(script, workdir):
     """Test that ma (shared, averaged) training, a replace evaluation and the horizon and prob sweeps run end to end."""
     name = f"family_{script}"
-    run_script(script, *TINY, "--env-id", "Pendulum-v1", "--confounder", "ma", "--confounder-horizon", "2",
+    run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "ma", "--confounder-horizon", "2",
                "--confounder-ma-average", "--confounder-shared", "--eval-confounder", "replace",
                "--eval-confounder-prob", "0.2", "--eval-confounder-horizons", "0", "3", "--eval-confounder-probs",
                "0.1", "0.5", "--eval-frequency", "0", "--run-name", name, cwd=workdir)
@@ -101,8 +108,18 @@ DOSAC_BAD_INPUT = [
 ]
 
 
-CASES = [(script, *case) for script in SCRIPTS for case in BAD_INPUT]
+ON_POLICY_BAD_INPUT = [
+    (["--num-steps", "100", "--num-minibatches", "32"], "--num-minibatches (32) must divide"),
+    (["--total-timesteps", "100", "--num-steps", "128"], "must be at least one rollout"),
+]
+ON_POLICY = ("ppo_continuous_action.py", "rpo_continuous_action.py")
+# the whole table on one off-policy and one on-policy script (check_args is shared), two cases on the others
+FULL = ("sac_continuous_action.py", "ppo_continuous_action.py")
+CASES = [(script, *case) for script in SCRIPTS for case in (BAD_INPUT if script in FULL else BAD_INPUT[1:3])
+         if not (script in ON_POLICY and "--learning-starts" in case[0])]
 CASES += [("dosac_continuous_action.py", *case) for case in DOSAC_BAD_INPUT]
+CASES += [(script, *case) for script in ON_POLICY for case in ON_POLICY_BAD_INPUT]
+CASES += [("rpo_continuous_action.py", ["--rpo-alpha", "-0.1"], "--rpo-alpha must be >= 0.0")]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])

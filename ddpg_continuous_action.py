@@ -1,0 +1,368 @@
+# Deep Deterministic Policy Gradient after CleanRL's ddpg_continuous_action.py
+# (https://docs.cleanrl.dev/rl-algorithms/ddpg/), brought to gymnasium >= 1.1 and to this project's protocol.
+"""DDPG (Lillicrap et al. 2016), one of the DoSAC paper's baselines.
+
+Differs from CleanRL's script in: gymnasium 1.x SAME_STEP autoreset (true final observations, truncations
+bootstrap), ``--num-envs`` (CleanRL's DDPG has one env only), an action confounder during training, evaluation of
+the deterministic actor (no exploration noise) clean / confounded / across noise scales, written to
+``runs/{run_name}/summary.json``.
+
+    python ddpg_continuous_action.py --env-id Hopper-v4 --total-timesteps 100000
+"""
+import os
+import random
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+import confounding
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, envs, confounder, replay sampling)"""
+    torch_deterministic: bool = True
+    """if toggled, sets `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled and a GPU is present, cuda is used"""
+    torch_threads: int = 1
+    """torch CPU threads; 1 is the safe default beside other busy processes (see README, Speed)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -e .[tracking]`)"""
+    wandb_project_name: str = "dosac"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of the agent performances (check out `videos` folder)"""
+    save_model: bool = False
+    """whether to save the model weights into `runs/{run_name}`"""
+    run_name: str | None = None
+    """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
+    progress: bool = True
+    """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
+
+    # Algorithm specific arguments
+    env_id: str = "Hopper-v4"
+    """the environment id of the task"""
+    total_timesteps: int = 1000000
+    """total environment steps of the experiments (all envs together)"""
+    num_envs: int = 1
+    """the number of parallel game environments (one gradient update per vector step)"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer"""
+    buffer_size: int = int(1e6)
+    """the replay memory buffer size"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    tau: float = 0.005
+    """target smoothing coefficient"""
+    batch_size: int = 256
+    """the batch size of sample from the reply memory"""
+    exploration_noise: float = 0.1
+    """the scale of exploration noise"""
+    learning_starts: int = 25000
+    """timestep to start learning (uniform random actions before)"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed)"""
+
+    # Confounder (confounding.py): the environment receives a + u
+    confounder: str = "iid"
+    """confounder kind during training: none, iid (the paper), ar1, episodic, ma, replace"""
+    confounder_mean: float = 0.0
+    """mean mu of u (paper: 0)"""
+    confounder_std: float = 1.0
+    """std sigma of u (paper: 1.0 for MuJoCo, 0.2 for LunarLander); for ma, the std of each draw"""
+    confounder_rho: float = 0.8
+    """lag-1 correlation of the ar1 confounder, |rho| < 1"""
+    confounder_clip: bool = True
+    """clip a + u to the action bounds"""
+    confounder_horizon: int = 0
+    """ma: the number H of past draws that enter u_t (H = 0 is iid)"""
+    confounder_ma_average: bool = False
+    """ma: average the H + 1 draws instead of summing them"""
+    confounder_shared: bool = False
+    """one scalar draw broadcast to every action dimension (Swamy et al. 2022)"""
+    confounder_prob: float = 0.0
+    """replace: probability alpha that the executed action is uniform in the box (Tessler et al. 2019)"""
+
+    # Evaluation (deterministic policy, raw returns, seeds disjoint from training's)
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    eval_frequency: int = 10000
+    """evaluate clean and confounded every this many steps (eval/... tags); 0 turns it off"""
+    eval_confounder: str | None = None
+    """kind of the confounded evaluation; default the training one (iid when training is clean)"""
+    eval_confounder_mean: float | None = None
+    """mean of the confounded evaluation; default the training one"""
+    eval_confounder_std: float | None = None
+    """std of the confounded evaluation; default the training one"""
+    eval_confounder_rho: float | None = None
+    """rho of the confounded evaluation; default the training one"""
+    eval_confounder_horizon: int | None = None
+    """ma horizon H of the confounded evaluation; default the training one"""
+    eval_confounder_prob: float | None = None
+    """replace probability alpha of the confounded evaluation; default the training one"""
+    eval_confounder_stds: tuple[float, ...] = ()
+    """stds of the final sensitivity sweep (paper Fig. 4: 0.3 0.6 ... 2.4 for MuJoCo)"""
+    eval_confounder_horizons: tuple[int, ...] = ()
+    """ma horizons H of a final sweep (kind ma, the other parameters of the confounded evaluation)"""
+    eval_confounder_probs: tuple[float, ...] = ()
+    """replace probabilities alpha of a final sweep (kind replace; Tessler et al.'s robustness control)"""
+
+
+
+def make_env(env_id, seed, idx, capture_video, run_name, confounder):
+    def thunk():
+        if capture_video and idx == 0:
+            env = confounding.make(env_id, confounder, seed, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = confounding.make(env_id, confounder, seed)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+# ALGO LOGIC: initialize agent here:
+class QNetwork(nn.Module):
+    def __init__(self, env):
+        super().__init__()
+        self.fc1 = nn.Linear(np.array(env.single_observation_space.shape).prod() + np.prod(env.single_action_space.shape), 256)
+        self.fc2 = nn.Linear(256, 256)
+        self.fc3 = nn.Linear(256, 1)
+
+    def forward(self, x, a):
+        x = torch.cat([x, a], 1)
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        x = self.fc3(x)
+        return x
+
+
+class Actor(nn.Module):
+    def __init__(self, env):
+        super().__init__()
+        self.fc1 = nn.Linear(np.array(env.single_observation_space.shape).prod(), 256)
+        self.fc2 = nn.Linear(256, 256)
+        self.fc_mu = nn.Linear(256, np.prod(env.single_action_space.shape))
+        # action rescaling
+        high, low = env.single_action_space.high, env.single_action_space.low
+        self.register_buffer("action_scale", torch.tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
+
+    def forward(self, x):
+        x = F.relu(self.fc1(x))
+        x = F.relu(self.fc2(x))
+        x = torch.tanh(self.fc_mu(x))
+        return x * self.action_scale + self.action_bias
+
+
+class ReplayBuffer:
+    """Transitions in preallocated arrays; uniform sampling from the buffer's own seeded generator."""
+
+    def __init__(self, size, obs_dim, act_dim, device, seed):
+        self.size, self.device, self.pos, self.full = size, device, 0, False
+        self.obs = np.zeros((size, obs_dim), dtype=np.float32)
+        self.next_obs = np.zeros((size, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((size, act_dim), dtype=np.float32)
+        self.rewards = np.zeros((size, 1), dtype=np.float32)
+        self.dones = np.zeros((size, 1), dtype=np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, obs, next_obs, actions, rewards, dones):
+        for i in range(len(obs)):  # one row per env
+            self.obs[self.pos], self.next_obs[self.pos], self.actions[self.pos] = obs[i], next_obs[i], actions[i]
+            self.rewards[self.pos], self.dones[self.pos] = rewards[i], dones[i]
+            self.pos = (self.pos + 1) % self.size
+            self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size):
+        idx = self.rng.integers(0, self.size if self.full else self.pos, size=batch_size)
+        return [torch.from_numpy(a[idx]).to(self.device) for a in (self.obs, self.actions, self.next_obs,
+                                                                  self.dones, self.rewards)]
+
+
+def final_observations(next_obs, infos):
+    """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
+    real_next_obs = next_obs.copy()
+    for idx in np.flatnonzero(infos.get("_final_obs", ())):
+        real_next_obs[idx] = infos["final_obs"][idx]
+    return real_next_obs
+
+
+def final_observations(next_obs, infos):
+    """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
+    real_next_obs = next_obs.copy()
+    for idx in np.flatnonzero(infos.get("_final_obs", ())):
+        real_next_obs[idx] = infos["final_obs"][idx]
+    return real_next_obs
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    confounding.check_args(args)
+    run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = f"runs/{run_name}"
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, monitor_gym=True, save_code=True)
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
+    confounder = confounding.confounder_from_args(args)
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    assert isinstance(envs.single_action_space, gym.spaces.Box), "only continuous action space is supported"
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    act_dim = int(np.prod(envs.single_action_space.shape))
+
+    actor = Actor(envs).to(device)
+    qf1 = QNetwork(envs).to(device)
+    qf1_target = QNetwork(envs).to(device)
+    target_actor = Actor(envs).to(device)
+    target_actor.load_state_dict(actor.state_dict())
+    qf1_target.load_state_dict(qf1.state_dict())
+    q_optimizer = optim.Adam(list(qf1.parameters()), lr=args.learning_rate)
+    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
+
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+
+    @torch.no_grad()
+    def policy(x):  # the deterministic actor, without exploration noise, used by every evaluation
+        return actor(torch.as_tensor(x, dtype=torch.float32, device=device)).cpu().numpy()
+
+    start_time = time.time()
+    progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
+    eval_history, train_returns, learning_start_time = [], [], None
+    global_step, actor_loss = 0, torch.tensor(float("nan"))
+
+    # TRY NOT TO MODIFY: start the game
+    obs, _ = envs.reset(seed=args.seed)
+    for iteration in range(args.total_timesteps // args.num_envs):
+        global_step = iteration * args.num_envs
+        # ALGO LOGIC: put action logic here
+        if global_step < args.learning_starts:
+            actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
+        else:
+            with torch.no_grad():
+                actions = actor(torch.Tensor(obs).to(device))
+                actions += torch.normal(0, actor.action_scale * args.exploration_noise)
+                actions = actions.cpu().numpy().clip(low, high)
+
+        # TRY NOT TO MODIFY: execute the game and log data.
+        next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            for i in np.flatnonzero(infos["final_info"]["_episode"]):
+                episodic_return = float(infos["final_info"]["episode"]["r"][i])
+                train_returns.append(episodic_return)
+                writer.add_scalar("charts/episodic_return", episodic_return, global_step)
+                writer.add_scalar("charts/episodic_length", infos["final_info"]["episode"]["l"][i], global_step)
+
+        # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation (done = terminations)
+        real_next_obs = final_observations(next_obs, infos)
+        rb.add(obs, real_next_obs, actions, rewards, terminations)
+
+        # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
+        obs = next_obs
+
+        # ALGO LOGIC: training.
+        if global_step >= args.learning_starts:
+            learning_start_time = learning_start_time or (time.time(), global_step)
+            b_obs, b_actions, b_next_obs, b_dones, b_rewards = rb.sample(args.batch_size)
+            with torch.no_grad():
+                next_state_actions = target_actor(b_next_obs)
+                qf1_next_target = qf1_target(b_next_obs, next_state_actions)
+                next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * args.gamma * (qf1_next_target).view(-1)
+
+            qf1_a_values = qf1(b_obs, b_actions).view(-1)
+            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+
+            # optimize the model
+            q_optimizer.zero_grad()
+            qf1_loss.backward()
+            q_optimizer.step()
+
+            if iteration % args.policy_frequency == 0:
+                actor_loss = -qf1(b_obs, actor(b_obs)).mean()
+                actor_optimizer.zero_grad()
+                actor_loss.backward()
+                actor_optimizer.step()
+
+                # update the target network
+                for param, target_param in zip(actor.parameters(), target_actor.parameters()):
+                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
+                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+
+            if iteration % 100 == 0:
+                writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
+                writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
+                writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+
+        if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
+            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history)
+        progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
+
+    global_step = args.total_timesteps // args.num_envs * args.num_envs
+    progress.close()
+    wall_time = time.time() - start_time
+    fields = {
+        "global_step": global_step,
+        "wall_time": wall_time,
+        "sps": global_step / wall_time,
+        "sps_learning": (global_step - learning_start_time[1]) / (time.time() - learning_start_time[0])
+        if learning_start_time else None,
+        "train": {"episodes": len(train_returns), "last_returns": train_returns[-10:],
+                  "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
+    }
+    # a late failure must not lose the run: weights first, then the evaluation, and the summary either way
+    if args.save_model:
+        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
+        torch.save((actor.state_dict(), qf1.state_dict()), model_path)
+        print(f"model saved to {model_path}")
+        fields["model_path"] = model_path
+    try:
+        fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
+        if args.env_id == confounding.LQ_ID:
+            fields["lq"] = confounding.lq_report(policy, args, envs)
+    finally:
+        path = confounding.write_summary(run_dir, args, **fields)
+        envs.close()
+        writer.close()
+    print(f"clean {fields['eval']['clean']['mean']:.1f}  confounded {fields['eval']['confounded']['mean']:.1f}  "
+          f"({global_step} steps, {fields['sps']:.0f} steps/s); summary: {path}")

@@ -1,0 +1,126 @@
+"""Unit-level checks of what the baselines do differently from CleanRL: time-limit truncations bootstrap, and
+PPO / RPO evaluate with frozen normalisation statistics on raw returns, saved and restored with the weights."""
+import importlib
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import confounding
+from conftest import TINY_FLAGS, read_summary, run_script
+
+
+class Walk(gym.Env):
+    """obs = [t]; terminates when the action is positive, else a TimeLimit truncates it."""
+
+    observation_space = gym.spaces.Box(-1e3, 1e3, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([0.0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.array([float(self.t)], np.float32), 1.0, bool(action[0] > 0), False, {}
+
+
+def walk_envs(limits=(10, 3, 3)):
+    return gym.vector.SyncVectorEnv([lambda n=n: gym.wrappers.TimeLimit(Walk(), n) for n in limits],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+@pytest.mark.parametrize("script", ["sac_continuous_action", "dosac_continuous_action", "td3_continuous_action",
+                                    "ddpg_continuous_action"])
+def test_off_policy_truncation_stores_true_last_observation(script):
+    """Test that a transition cut by the time limit stores its true last observation (to bootstrap from) while the
+    stored done is the termination flag only; a terminated one stores its last observation too."""
+    final_observations = importlib.import_module(script).final_observations
+    envs = walk_envs()
+    obs, _ = envs.reset(seed=0)
+    for _ in range(2):
+        obs, *_ = envs.step(np.full((3, 1), -1.0, np.float32))
+    # third step: env 0 terminates (positive action), envs 1 and 2 hit the limit of 3
+    next_obs, _, terminations, truncations, infos = envs.step(np.array([[1.0], [-1.0], [-1.0]], np.float32))
+    assert terminations.tolist() == [True, False, False] and truncations.tolist() == [False, True, True]
+    np.testing.assert_array_equal(next_obs[:, 0], 0.0)  # SAME_STEP: already the reset observations
+    np.testing.assert_array_equal(final_observations(next_obs, infos)[:, 0], 3.0)
+    np.testing.assert_array_equal(next_obs[:, 0], 0.0)  # not modified in place
+    # the scripts store dones = terminations: truncated rows keep (1 - done) = 1 in the target, i.e. bootstrap
+    np.testing.assert_array_equal(1 - terminations.astype(np.float32), [0.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
+def test_on_policy_truncation_adds_discounted_value(script):
+    """Test that PPO / RPO add gamma V(s_T) to the last reward of a truncated episode only, V taken at the true last
+    observation, and leave terminations alone."""
+    bootstrap_truncated = importlib.import_module(script).bootstrap_truncated
+    envs = walk_envs()
+    envs.reset(seed=0)
+    for _ in range(2):
+        envs.step(np.full((3, 1), -1.0, np.float32))
+    _, rewards, terminations, truncations, infos = envs.step(np.array([[1.0], [-1.0], [-1.0]], np.float32))
+
+    def value_fn(o):  # a stand-in critic: V(s) = 10 s
+        return torch.as_tensor(10.0 * o)
+
+    out = bootstrap_truncated(rewards, terminations, truncations, infos, value_fn, gamma=0.5)
+    np.testing.assert_allclose(out, [1.0, 1.0 + 0.5 * 30.0, 1.0 + 0.5 * 30.0])
+    np.testing.assert_array_equal(rewards, 1.0)  # the input is left as it was
+
+
+def ppo_agent(script, env_id="Pendulum-v1"):
+    module = importlib.import_module(script)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id)])
+    agent = module.Agent(envs, 0.5) if script.startswith("rpo") else module.Agent(envs)
+    return module, agent
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
+def test_evaluation_uses_frozen_statistics_and_raw_returns(script):
+    """Test that evaluating the PPO / RPO policy feeds the network inputs normalised with the training statistics,
+    does not update those statistics, and reports the environment's raw returns."""
+    _, agent = ppo_agent(script)
+    agent.obs_rms.update(np.random.default_rng(0).normal([0.5, -0.2, 3.0], [0.1, 0.3, 2.0], size=(500, 3)))
+    before = {k: v.clone() for k, v in agent.state_dict().items() if "rms" in k}
+    seen = []
+    agent.actor_mean[0].register_forward_hook(lambda m, inp, out: seen.append(inp[0].clone()))
+
+    @torch.no_grad()
+    def policy(x):  # as in the script
+        return agent.actor_mean(agent.normalize(x)).numpy().clip(-2.0, 2.0)
+
+    result = confounding.evaluate(policy, "Pendulum-v1", confounding.Confounder("none"), episodes=1, seed=0)
+    for k, v in agent.state_dict().items():
+        if "rms" in k:
+            torch.testing.assert_close(v, before[k])
+    # replay the same episode by hand: inputs are (obs - mean) / sqrt(var + 1e-8) clipped, rewards raw
+    env = gym.make("Pendulum-v1")
+    obs, _ = env.reset(seed=0 + confounding.EVAL_SEED_OFFSET)
+    mean, var = agent.obs_rms.mean.numpy(), agent.obs_rms.var.numpy()
+    np.testing.assert_allclose(seen[0].numpy()[0], np.clip((obs - mean) / np.sqrt(var + 1e-8), -10, 10), rtol=1e-5)
+    total, done = 0.0, False
+    while not done:
+        obs, r, terminated, truncated, _ = env.step(policy(obs[None])[0])
+        total, done = total + r, terminated or truncated
+    assert result["returns"] == [pytest.approx(total)]
+    assert total < -10  # Pendulum's raw scale, not a normalised one
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action.py", "rpo_continuous_action.py"])
+def test_saved_model_restores_normalisation_statistics(script, workdir):
+    """Test that --save-model stores the observation statistics with the weights and loading restores them."""
+    name = f"save_{script}"
+    run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--save-model", "--eval-frequency", "0",
+               "--run-name", name, cwd=workdir)
+    summary = read_summary(workdir, name)
+    _, agent = ppo_agent(Path(script).stem)
+    fresh = agent.obs_rms.mean.clone()
+    agent.load_state_dict(torch.load(workdir / summary["model_path"]))
+    assert agent.obs_rms.count.item() == pytest.approx(summary["obs_rms"]["count"])
+    assert agent.obs_rms.count.item() > 500  # every training step updated it: 512 steps and the first reset
+    np.testing.assert_allclose(agent.obs_rms.mean.numpy(), summary["obs_rms"]["mean"])
+    assert not torch.equal(agent.obs_rms.mean, fresh)
