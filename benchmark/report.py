@@ -1,0 +1,223 @@
+"""The paper's tables and plots from a runs folder: reads every summary.json (and the TensorBoard events beside it)
+under RUNS and writes report.md, report.json and PNG plots.
+
+    python benchmark/report.py runs/paper-confounded            # -> runs/paper-confounded/report/
+
+Tables: method x env, mean +- standard error over seeds of each run's mean evaluation return, clean and confounded
+(paper Tables 1-2 or the appendix tables, by how the runs were trained); the interquartile mean over seeds with a
+95% stratified-bootstrap confidence interval (Agarwal et al. 2021, rliable's method); the seeds and budget of each
+cell; cells resting on fewer than 2 seeds are marked *. Plots: learning curves with standard-error bands (training
+return, periodic clean and confounded evaluation: paper Fig. 3) and the sensitivity curves over noise scales
+(Fig. 4; and over the ma horizon or replace probability where swept).
+"""
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+SWEEPS = {"sweep": ("confounder_std", "confounder std"), "sweep_horizon": ("confounder_horizon", "ma horizon H"),
+          "sweep_prob": ("confounder_prob", "replace probability alpha")}
+
+
+def method_name(summary):
+    return summary["args"]["exp_name"].removesuffix("_continuous_action")
+
+
+def load_runs(folder):
+    runs = []
+    for path in sorted(Path(folder).rglob("summary.json")):
+        summary = json.loads(path.read_text())
+        if "eval" in summary:
+            runs.append({"dir": path.parent, "method": method_name(summary), "env": summary["args"]["env_id"],
+                         "seed": summary["args"]["seed"], "summary": summary})
+    return runs
+
+
+def mean_se(values):
+    values = np.asarray(values, dtype=float)
+    se = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return float(values.mean()), float(se)
+
+
+def iqm(values):
+    """Interquartile mean as rliable computes it: scipy's trim_mean(x, 0.25), int(0.25 n) cut from each end."""
+    values = np.sort(np.asarray(values, dtype=float))
+    cut = int(0.25 * len(values))
+    return float(values[cut:len(values) - cut].mean())
+
+
+def iqm_ci(values, reps=2000, seed=0):
+    """IQM and a 95% percentile bootstrap interval over seeds (one task: the stratified bootstrap is this one)."""
+    values = np.asarray(values, dtype=float)
+    rng = np.random.default_rng(seed)
+    boot = [iqm(rng.choice(values, size=len(values), replace=True)) for _ in range(reps)]
+    return iqm(values), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+
+
+def cells(runs):
+    """(method, env) -> the numbers of every table cell."""
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["method"], r["env"])].append(r)
+    out = {}
+    for key, group in sorted(groups.items()):
+        group.sort(key=lambda r: r["seed"])
+        cell = {"seeds": [r["seed"] for r in group], "steps": sorted({r["summary"]["global_step"] for r in group}),
+                "train_confounder": sorted({json.dumps(r["summary"]["eval"].get("train_confounder", {}))
+                                            for r in group})}
+        for name in ("clean", "confounded"):
+            scores = [r["summary"]["eval"][name]["mean"] for r in group]
+            mean, se = mean_se(scores)
+            value, lo, hi = iqm_ci(scores)
+            cell[name] = {"scores": scores, "mean": mean, "se": se, "iqm": value, "iqm_ci": [lo, hi]}
+        out[key] = cell
+    return out
+
+
+def fmt_steps(steps):
+    return "/".join(f"{s / 1e6:g}M" if s >= 1e6 else f"{s / 1e3:g}k" if s >= 1e3 else str(s) for s in steps)
+
+
+def table(table_cells, methods, envs, render):
+    lines = ["| method | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    for m in methods:
+        row = [render(table_cells[(m, e)]) if (m, e) in table_cells else "" for e in envs]
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
+    return lines
+
+
+def markdown(table_cells, folder):
+    methods = sorted({m for m, _ in table_cells})
+    envs = sorted({e for _, e in table_cells})
+    star = lambda c: " *" if len(c["seeds"]) < 2 else ""  # noqa: E731
+    lines = [f"# Results: {folder}", "",
+             "Mean +- standard error over seeds of each run's mean evaluation return (deterministic policy, raw "
+             "returns); * marks cells with fewer than 2 seeds. IQM: interquartile mean over seeds with a 95% "
+             "bootstrap confidence interval.", ""]
+    for name, title in (("clean", "Evaluation without confounders"), ("confounded", "Evaluation with confounders")):
+        lines += [f"## {title}", ""]
+        lines += table(table_cells, methods, envs, lambda c: f"{c[name]['mean']:.1f} ± {c[name]['se']:.1f}{star(c)}")
+        lines += ["", f"IQM [95% CI], {title.lower()}:", ""]
+        lines += table(table_cells, methods, envs,
+                       lambda c: f"{c[name]['iqm']:.1f} [{c[name]['iqm_ci'][0]:.1f}, {c[name]['iqm_ci'][1]:.1f}]")
+        lines.append("")
+    lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",
+              "|---|---|---|---|---|"]
+    for (m, e), c in table_cells.items():
+        trained = "; ".join(_describe(json.loads(t)) for t in c["train_confounder"])
+        lines.append(f"| {m} | {e} | {' '.join(map(str, c['seeds']))} | {fmt_steps(c['steps'])} | {trained} |")
+    return "\n".join(lines) + "\n"
+
+
+def _describe(confounder):
+    if not confounder or confounder.get("kind") == "none":
+        return "no confounder"
+    kind = confounder["kind"]
+    if kind == "replace":
+        return f"replace alpha={confounder['prob']}"
+    extra = {"ar1": f" rho={confounder['rho']}", "ma": f" H={confounder['horizon']}"}.get(kind, "")
+    return f"{kind} mean={confounder['mean']} std={confounder['std']}{extra}"
+
+
+def training_curve(run_dir, n=50):
+    """charts/episodic_return from the run's TensorBoard events as (steps, returns)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    if "charts/episodic_return" not in acc.Tags()["scalars"]:
+        return None
+    events = acc.Scalars("charts/episodic_return")
+    return np.array([e.step for e in events]), np.array([e.value for e in events])
+
+
+def band(ax, curves, label):
+    """Mean +- standard error of curves given as (x, y), on a common grid over the range all of them cover."""
+    curves = [c for c in curves if c is not None and len(c[0]) > 0]
+    if not curves:
+        return
+    lo, hi = max(c[0][0] for c in curves), min(c[0][-1] for c in curves)
+    grid = np.linspace(lo, hi, 50) if hi > lo else np.array([lo])
+    ys = np.array([np.interp(grid, x, y) for x, y in curves])
+    mean = ys.mean(0)
+    se = ys.std(0, ddof=1) / np.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
+    ax.plot(grid, mean, label=f"{label} (n={len(ys)})")
+    ax.fill_between(grid, mean - se, mean + se, alpha=0.25)
+
+
+def plots(runs, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r["env"] for r in runs})
+    methods = sorted({r["method"] for r in runs})
+    written = []
+    rows = [("training return", None), ("evaluation, clean", "clean"), ("evaluation, confounded", "confounded")]
+    fig, axes = plt.subplots(3, len(envs), figsize=(4.5 * len(envs), 9), squeeze=False)
+    for j, env in enumerate(envs):
+        for m in methods:
+            group = [r for r in runs if r["env"] == env and r["method"] == m]
+            for i, (_, key) in enumerate(rows):
+                if key is None:
+                    curves = [training_curve(r["dir"]) for r in group]
+                else:
+                    curves = [(np.array([p["step"] for p in r["summary"]["eval"].get("periodic", [])]),
+                               np.array([p[key] for p in r["summary"]["eval"].get("periodic", [])])) for r in group]
+                band(axes[i][j], curves, m)
+        axes[0][j].set_title(env)
+        for i, (title, _) in enumerate(rows):
+            axes[i][j].set_ylabel(title)
+            axes[i][j].set_xlabel("environment steps")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "learning_curves.png", dpi=100)
+    plt.close(fig)
+    written.append("learning_curves.png")
+    for key, (field, label) in SWEEPS.items():
+        if not any(r["summary"]["eval"].get(key) for r in runs):
+            continue
+        fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.5), squeeze=False)
+        for j, env in enumerate(envs):
+            for m in methods:
+                group = [r["summary"]["eval"].get(key, []) for r in runs if r["env"] == env and r["method"] == m]
+                band(axes[0][j], [(np.array([p[field] for p in g]), np.array([p["mean"] for p in g]))
+                                  for g in group if g], m)
+            axes[0][j].set_title(env)
+            axes[0][j].set_xlabel(label)
+            axes[0][j].set_ylabel("evaluation return")
+        axes[0][0].legend(fontsize=8)
+        fig.tight_layout()
+        name = f"sensitivity_{field.removeprefix('confounder_')}.png"
+        fig.savefig(out / name, dpi=100)
+        plt.close(fig)
+        written.append(name)
+    return written
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", help="a folder holding run folders with summary.json (searched recursively)")
+    p.add_argument("--out", default=None, help="where to write (default RUNS/report)")
+    p.add_argument("--no-plots", action="store_true", help="tables only (no matplotlib needed)")
+    args = p.parse_args(argv)
+    runs = load_runs(args.runs)
+    if not runs:
+        print(f"error: no finished run (summary.json with eval) under {args.runs}", file=sys.stderr)
+        return 2
+    out = Path(args.out or Path(args.runs) / "report")
+    out.mkdir(parents=True, exist_ok=True)
+    table_cells = cells(runs)
+    (out / "report.md").write_text(markdown(table_cells, args.runs))
+    (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
+    written = [] if args.no_plots else plots(runs, out)
+    print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

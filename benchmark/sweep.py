@@ -1,0 +1,215 @@
+"""Sweeps algorithms x env ids x seeds, locally (N one-thread runs at a time) or as one SLURM job array.
+
+Each run lands in runs/{name}/{env_id}__{algo}__{seed}/ with a log in runs/{name}/logs/. A run whose summary.json
+exists is skipped, so a stopped sweep restarts where it was; a failed run does not stop the others, and the sweep
+exits non-zero naming the failures. Named experiments reproduce the paper's protocol (Tables 1-2, the appendix
+tables, Fig. 4) at its budget, or at --total-timesteps.
+"""
+import argparse
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ALGOS = {name: f"{name}_continuous_action.py" for name in ("dosac", "sac", "ace", "td3", "ddpg", "ppo", "rpo")}
+PAPER_ENVS = ["Ant-v4", "Humanoid-v4", "Walker2d-v4", "LunarLanderContinuous-v3"]
+EXPERIMENTS = {
+    "custom": "no flags of its own: the algorithms' defaults and what follows --",
+    "paper-confounded": "trained with iid confounders, evaluated clean and confounded (paper Tables 1-2)",
+    "paper-clean": "trained clean, evaluated clean and with iid confounders (paper appendix tables)",
+    "paper-sensitivity": "trained confounded, evaluated over the noise scales of the paper's Fig. 4",
+}
+
+
+def paper_std(env_id):
+    """The paper's confounder std: 0.2 for LunarLander, 1.0 for the MuJoCo tasks (paper Table 3)."""
+    return 0.2 if "LunarLander" in env_id else 1.0
+
+
+def paper_budget(env_id):
+    return 1_000_000 if "LunarLander" in env_id else 2_000_000
+
+
+def paper_levels(env_id):
+    """Fig. 4's noise scales: 0.1 ... 0.7 for LunarLander, 0.3 ... 2.4 for MuJoCo."""
+    return [round(0.1 * i, 1) for i in range(1, 8)] if "LunarLander" in env_id else [round(0.3 * i, 1) for i in range(1, 9)]
+
+
+def experiment_flags(experiment, env_id, total_timesteps):
+    flags = []
+    if experiment != "custom" or total_timesteps:
+        flags += ["--total-timesteps", str(total_timesteps or paper_budget(env_id))]
+    std = str(paper_std(env_id))
+    if experiment in ("paper-confounded", "paper-sensitivity"):
+        flags += ["--confounder", "iid", "--confounder-mean", "0", "--confounder-std", std]
+    if experiment == "paper-clean":
+        flags += ["--confounder", "none", "--eval-confounder", "iid", "--eval-confounder-std", std]
+    if experiment == "paper-sensitivity":
+        flags += ["--eval-confounder-stds", *map(str, paper_levels(env_id))]
+    return flags
+
+
+def plan(args):
+    """The runs of the sweep: (run_name, log path, command) for each algorithm x env x seed."""
+    runs = []
+    for env_id in args.env_ids:
+        for algo in args.algos:
+            for seed in args.seeds:
+                run_name = f"{args.name}/{env_id}__{algo}__{seed}"
+                cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed),
+                       "--exp-name", algo, "--run-name", run_name,
+                       *experiment_flags(args.experiment, env_id, args.total_timesteps), *args.extra]
+                runs.append((run_name, Path("runs") / args.name / "logs" / f"{env_id}__{algo}__{seed}.log", cmd))
+    return runs
+
+
+def is_done(run_name):
+    return (Path("runs") / run_name / "summary.json").is_file()
+
+
+def run_local(run, env):
+    run_name, log, cmd = run
+    run_dir = Path("runs") / run_name
+    if run_dir.exists():  # an unfinished earlier attempt: start it afresh rather than mix two runs' events
+        shutil.rmtree(run_dir)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+    return run_name, rc, time.time() - start
+
+
+def local(args, todo):
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    failed = []
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        for i, (run_name, rc, seconds) in enumerate(pool.map(lambda r: run_local(r, env), todo), 1):
+            ok = rc == 0 and is_done(run_name)
+            print(f"[{i}/{len(todo)}] {'ok' if ok else f'FAILED (exit {rc})'} {run_name} ({seconds:.0f} s)", flush=True)
+            if not ok:
+                failed.append(run_name)
+    return failed
+
+
+def render_slurm(args, todo):
+    template = (ROOT / "benchmark" / "slurm_template.sbatch").read_text()
+    extra = [f"#SBATCH --partition={args.partition}"] if args.partition else []
+    extra += [f"#SBATCH --mem={args.mem}"] if args.mem else []
+    commands = [shlex.quote(f"{shlex.join(cmd)} > {shlex.quote(str(log))} 2>&1") for _, log, cmd in todo]
+    fill = {
+        "job_name": args.name.replace("/", "_"),
+        "array": f"0-{len(todo) - 1}%{args.concurrency or args.workers}",
+        "cpus_per_task": str(args.cpus_per_task),
+        "time": args.time,
+        "log_dir": str(Path.cwd() / "runs" / args.name / "logs"),
+        "extra_sbatch": "\n".join(extra),
+        "n_runs": str(len(todo)),
+        "concurrency": str(args.concurrency or args.workers),
+        "workdir": shlex.quote(str(Path.cwd())),
+        "commands": "\n".join(f"  {c}" for c in commands),
+    }
+    for key, value in fill.items():
+        template = template.replace("{{" + key + "}}", value)
+    return template
+
+
+def slurm(args, todo):
+    script = render_slurm(args, todo)
+    if args.dry_run:
+        print(script)
+        return []
+    path = Path("runs") / args.name / "sweep.sbatch"
+    (path.parent / "logs").mkdir(parents=True, exist_ok=True)
+    for run_name, _, _ in todo:  # as locally: unfinished attempts start afresh
+        shutil.rmtree(Path("runs") / run_name, ignore_errors=True)
+    path.write_text(script)
+    cmd = ["sbatch", "--parsable", *(["--wait"] if args.wait else []), str(path)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    job_id = proc.stdout.strip().split(";")[0]
+    if job_id:
+        print(f"submitted job array {job_id} ({len(todo)} runs): {path}", flush=True)
+    if proc.returncode != 0 and not args.wait or not job_id:
+        detail = " | ".join((proc.stderr.strip() or proc.stdout.strip()).splitlines())
+        fail(f"sbatch failed (exit {proc.returncode}): {detail}")
+    return [run_name for run_name, _, _ in todo if not is_done(run_name)] if args.wait else []
+
+
+def fail(message):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        fail(f"{message} (see ./benchmark.sh --help)")
+
+
+def parse(argv):
+    extra = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1:]
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+               epilog="experiments:\n" + "\n".join(f"  {k}: {v}" for k, v in EXPERIMENTS.items())
+               + "\n\nflags after -- pass through to every run, e.g. -- --total-timesteps 200000 --eval-episodes 5")
+    p.add_argument("--algos", nargs="+", default=["dosac", "sac"], help=f"among {', '.join(ALGOS)}")
+    p.add_argument("--env-ids", nargs="*", default=None, help="gymnasium ids (default: the paper's four tasks)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5], help="default: the paper's 5 seeds")
+    p.add_argument("--experiment", choices=list(EXPERIMENTS), default="custom")
+    p.add_argument("--name", default=None, help="the sweep's folder under runs/ (default: the experiment's name)")
+    p.add_argument("--total-timesteps", type=int, default=None, help="budget of every run (default: the paper's)")
+    p.add_argument("--workers", type=int, default=1, help="runs at a time, each with one torch thread")
+    p.add_argument("--dry-run", action="store_true", help="print the commands (or the sbatch script) only")
+    p.add_argument("--python", default=sys.executable, help="the interpreter that runs the scripts")
+    s = p.add_argument_group("SLURM")
+    s.add_argument("--slurm", action="store_true", help="submit one sbatch job array instead of running locally")
+    s.add_argument("--partition", default=None, help="default: the cluster's default partition")
+    s.add_argument("--time", default="24:00:00", help="time limit of each array task")
+    s.add_argument("--cpus-per-task", type=int, default=1)
+    s.add_argument("--mem", default=None, help="memory of each task, e.g. 4G (default: the cluster's)")
+    s.add_argument("--concurrency", type=int, default=None, help="the array's %%N: tasks at a time (default --workers)")
+    s.add_argument("--wait", action="store_true", help="wait for the job array to end, then report failures")
+    args = p.parse_args(argv)
+    args.extra = extra
+    args.env_ids = PAPER_ENVS if args.env_ids is None else args.env_ids
+    args.name = args.name or args.experiment
+    unknown = [a for a in args.algos if a not in ALGOS]
+    if unknown:
+        fail(f"unknown algorithm {', '.join(unknown)}: choose among {', '.join(ALGOS)}")
+    missing = [a for a in args.algos if not (ROOT / ALGOS[a]).is_file()]
+    if missing:
+        fail(f"algorithm {', '.join(missing)} has no script here ({', '.join(ALGOS[a] for a in missing)})")
+    if not args.env_ids:
+        fail("--env-ids is empty: give at least one environment id")
+    if args.workers < 1 or (args.concurrency is not None and args.concurrency < 1):
+        fail("--workers and --concurrency must be >= 1")
+    if args.slurm and not args.dry_run and shutil.which("sbatch") is None:
+        fail("--slurm needs sbatch on PATH (is this a SLURM login node?); --dry-run prints the script anyway")
+    return args
+
+
+def main(argv=None):
+    args = parse(sys.argv[1:] if argv is None else argv)
+    runs = plan(args)
+    todo = [r for r in runs if not is_done(r[0])]
+    print(f"{args.name}: {len(runs)} runs, {len(runs) - len(todo)} already done, {len(todo)} to run", flush=True)
+    if not todo:
+        return 0
+    if args.dry_run and not args.slurm:
+        for _, log, cmd in todo:
+            print(f"{shlex.join(cmd)} > {shlex.quote(str(log))} 2>&1")
+        return 0
+    failed = slurm(args, todo) if args.slurm else local(args, todo)
+    if failed:
+        print(f"{len(failed)} failed (logs in runs/{args.name}/logs/): {' '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

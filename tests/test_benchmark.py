@@ -1,0 +1,161 @@
+"""benchmark.sh and the results report: a tiny local sweep, resuming, failures, bad input, and a real SLURM cluster."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+import slurm_cluster
+from conftest import ROOT
+
+SWEEP = ["--algos", "sac", "td3", "--env-ids", "Pendulum-v1", "--seeds", "1", "2", "--workers", "2"]
+TINY_RUN = ["--", "--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--eval-frequency",
+            "250", "--eval-episodes", "2", "--eval-confounder-stds", "0.5", "1.0"]
+
+
+def sweep(*flags, cwd, env=None):
+    env = dict(env or os.environ, PYTHON=sys.executable, PYTHONPATH=str(ROOT))
+    return subprocess.run([str(ROOT / "benchmark.sh"), *flags], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=900)
+
+
+def report(folder, cwd):
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), folder], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = Path(cwd) / folder / "report"
+    return json.loads((out / "report.json").read_text()), (out / "report.md").read_text(), out
+
+
+def summaries(cwd, name):
+    return {p.parent.name: json.loads(p.read_text()) for p in (Path(cwd) / "runs" / name).glob("*/summary.json")}
+
+
+def check_report_matches_runs(cwd, name):
+    cells, md, out = report(f"runs/{name}", cwd)
+    runs = summaries(cwd, name)
+    assert set(cells) == {"sac|Pendulum-v1", "td3|Pendulum-v1"}
+    for key, cell in cells.items():
+        algo = key.split("|")[0]
+        assert cell["seeds"] == [1, 2] and cell["steps"] == [500]
+        for name_ in ("clean", "confounded"):
+            scores = [runs[f"Pendulum-v1__{algo}__{s}"]["eval"][name_]["mean"] for s in (1, 2)]
+            assert cell[name_]["scores"] == scores
+            mean, se = sum(scores) / 2, abs(scores[0] - scores[1]) / 2  # n = 2: SE = |x1 - x2| / 2
+            assert cell[name_]["mean"] == pytest.approx(mean) and cell[name_]["se"] == pytest.approx(se)
+            assert f"| {algo} | {mean:.1f} ± {se:.1f} |" in md
+            lo, hi = cell[name_]["iqm_ci"]
+            assert min(scores) <= lo <= cell[name_]["iqm"] <= hi <= max(scores)
+    assert (out / "learning_curves.png").stat().st_size > 10000 and (out / "sensitivity_std.png").is_file()
+    assert "± " in md and not any(line.endswith(" * |") or " * |" in line for line in md.splitlines())  # 2 seeds each
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("sweep")
+    proc = sweep(*SWEEP, "--name", "tiny", *TINY_RUN, cwd=cwd)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return cwd, proc
+
+
+def test_local_sweep_then_report(tiny_sweep):
+    """Test that a 2 x 1 x 2 sweep runs every run, one log each, and the report's cells equal the summaries."""
+    cwd, proc = tiny_sweep
+    assert "4 runs, 0 already done, 4 to run" in proc.stdout and proc.stdout.count(" ok ") == 4
+    assert len(list((cwd / "runs" / "tiny" / "logs").glob("*.log"))) == 4
+    check_report_matches_runs(cwd, "tiny")
+
+
+def test_cells_with_one_seed_are_marked(tiny_sweep, tmp_path):
+    """Test that a cell resting on fewer than 2 seeds is marked * and has no standard error."""
+    shutil.copytree(tiny_sweep[0] / "runs" / "tiny" / "Pendulum-v1__sac__1", tmp_path / "one" / "run")
+    cells, md, _ = report("one", tmp_path)
+    assert cells["sac|Pendulum-v1"]["seeds"] == [1]
+    assert "± nan *" in md
+
+
+def test_rerun_skips_done_and_reruns_missing(tiny_sweep):
+    """Test that rerunning runs nothing new, and that deleting one summary reruns just that run."""
+    cwd, _ = tiny_sweep
+    proc = sweep(*SWEEP, "--name", "tiny", *TINY_RUN, cwd=cwd)
+    assert proc.returncode == 0 and "4 runs, 4 already done, 0 to run" in proc.stdout
+    (cwd / "runs" / "tiny" / "Pendulum-v1__td3__2" / "summary.json").unlink()
+    proc = sweep(*SWEEP, "--name", "tiny", *TINY_RUN, cwd=cwd)
+    assert proc.returncode == 0 and "3 already done, 1 to run" in proc.stdout
+    assert "[1/1] ok tiny/Pendulum-v1__td3__2" in proc.stdout and proc.stdout.count(" ok ") == 1
+    assert (cwd / "runs" / "tiny" / "Pendulum-v1__td3__2" / "summary.json").is_file()
+
+
+def test_failed_run_leaves_others_and_exits_nonzero(tmp_path):
+    """Test that a failing run does not stop the others, and the sweep exits non-zero naming it."""
+    proc = sweep("--algos", "sac", "--env-ids", "NoSuchEnv-v0", "Pendulum-v1", "--seeds", "1", "--name", "mixed",
+                 *TINY_RUN, cwd=tmp_path)
+    assert proc.returncode == 1
+    assert "FAILED (exit 2) mixed/NoSuchEnv-v0__sac__1" in proc.stdout and "ok mixed/Pendulum-v1__sac__1" in proc.stdout
+    assert "1 failed" in proc.stderr and "mixed/NoSuchEnv-v0__sac__1" in proc.stderr
+    assert "is not a registered gymnasium environment" in (tmp_path / "runs/mixed/logs/NoSuchEnv-v0__sac__1.log").read_text()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--algos", "sac", "a2c"], "unknown algorithm a2c"),
+    (["--env-ids"], "--env-ids is empty"),
+    (["--seeds", "x"], "invalid int value"),
+    (["--slurm"], "--slurm needs sbatch on PATH"),
+])
+def test_bad_input_one_line(flags, message, tmp_path):
+    """Test that bad input gives one clear line on stderr and exit status 2."""
+    bin_dir = tmp_path / "bin"  # a PATH with what benchmark.sh needs and no sbatch
+    bin_dir.mkdir()
+    for tool in ("bash", "dirname"):
+        (bin_dir / tool).symlink_to(shutil.which(tool))
+    proc = sweep(*flags, cwd=tmp_path, env=dict(os.environ, PATH=str(bin_dir)))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+
+
+def test_named_experiment_and_slurm_dry_run(tmp_path):
+    """Test that a named experiment passes the paper's flags and --slurm --dry-run renders the array script only."""
+    proc = sweep("--experiment", "paper-sensitivity", "--algos", "dosac", "sac", "--env-ids", "Ant-v4",
+                 "LunarLanderContinuous-v3", "--seeds", "1", "2", "3", "--slurm", "--dry-run", "--concurrency", "4",
+                 "--partition", "cpu", "--time", "02:00:00", "--total-timesteps", "1000", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    script = proc.stdout
+    assert "#SBATCH --array=0-11%4" in script and "#SBATCH --partition=cpu" in script
+    assert "#SBATCH --time=02:00:00" in script and "12 runs" in script
+    assert "--eval-confounder-stds 0.3 0.6 0.9 1.2 1.5 1.8 2.1 2.4" in script
+    assert "--eval-confounder-stds 0.1 0.2 0.3 0.4 0.5 0.6 0.7" in script
+    assert "LunarLanderContinuous-v3 --seed 1 --exp-name dosac" in script and "--confounder-std 0.2" in script
+    assert not (tmp_path / "runs").exists()  # a dry run writes nothing
+    bash = subprocess.run(["bash", "-n"], input=script, text=True, capture_output=True)
+    assert bash.returncode == 0, bash.stderr
+
+
+@pytest.fixture
+def slurm():
+    if not slurm_cluster.available():
+        pytest.skip("SLURM or munge is not installed here, or not as root (.ci/run installs them)")
+    # munged wants every folder above its socket world-executable, which pytest's tmp_path is not
+    root = Path(tempfile.mkdtemp(prefix="dosac-slurm-", dir="/tmp"))
+    env = slurm_cluster.start(root)
+    yield env
+    slurm_cluster.stop(root)
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def test_sweep_on_a_real_slurm_cluster(slurm, tmp_path):
+    """Test that --slurm submits one job array to a real one-node cluster, every run finishes, the report reads them."""
+    cwd = tmp_path / "work"
+    cwd.mkdir()
+    proc = sweep(*SWEEP, "--name", "tiny", "--slurm", "--wait", *TINY_RUN, cwd=cwd, env=slurm)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "submitted job array" in proc.stdout
+    assert (cwd / "runs" / "tiny" / "sweep.sbatch").is_file()
+    assert len(summaries(cwd, "tiny")) == 4
+    check_report_matches_runs(cwd, "tiny")
+    again = sweep(*SWEEP, "--name", "tiny", "--slurm", *TINY_RUN, cwd=cwd, env=slurm)
+    assert again.returncode == 0 and "0 to run" in again.stdout
