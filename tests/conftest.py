@@ -21,6 +21,8 @@ TINY = [*OFF_POLICY_TINY, "--hidden-dim", "32", *EVAL_TINY]  # SAC and DoSAC
 TINY_FLAGS = {
     "sac_continuous_action.py": TINY,
     "dosac_continuous_action.py": TINY,
+    "ace_continuous_action.py": [*TINY, "--num-layers", "2", "--causal-method", "sink_lasso",
+                                 "--causal-sample-interval", "200", "--reset-interval", "100"],
     "td3_continuous_action.py": [*OFF_POLICY_TINY, *EVAL_TINY],
     "ddpg_continuous_action.py": [*OFF_POLICY_TINY, *EVAL_TINY],
     "ppo_continuous_action.py": [*ON_POLICY_TINY, *EVAL_TINY],

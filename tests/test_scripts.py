@@ -14,6 +14,7 @@ PPO_TAGS = ["charts/learning_rate", "losses/value_loss", "losses/policy_loss", "
 SCRIPTS = {
     "sac_continuous_action.py": SAC_TAGS,
     "dosac_continuous_action.py": SAC_TAGS + ["losses/reconstructor_nll", "losses/causal_entropy"],
+    "ace_continuous_action.py": SAC_TAGS + ["losses/causal_weight_0", "charts/dormant_ratio"],
     "td3_continuous_action.py": ["losses/qf1_loss", "losses/qf2_loss", "losses/qf1_values", "losses/actor_loss"],
     "ddpg_continuous_action.py": ["losses/qf1_loss", "losses/qf1_values", "losses/actor_loss"],
     "ppo_continuous_action.py": PPO_TAGS,
@@ -120,6 +121,7 @@ CASES = [(script, *case) for script in SCRIPTS for case in (BAD_INPUT if script 
 CASES += [("dosac_continuous_action.py", *case) for case in DOSAC_BAD_INPUT]
 CASES += [(script, *case) for script in ON_POLICY for case in ON_POLICY_BAD_INPUT]
 CASES += [("rpo_continuous_action.py", ["--rpo-alpha", "-0.1"], "--rpo-alpha must be >= 0.0")]
+CASES += [("ace_continuous_action.py", ["--causal-method", "pc"], "--causal-method must be one of directlingam, sink_lasso")]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
