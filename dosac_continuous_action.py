@@ -55,6 +55,8 @@ class Args:
     """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
     progress: bool = True
     """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
+    compile: bool = False
+    """torch.compile the critic and actor losses (the first updates compile: summary.json's compile_seconds)"""
 
     # Algorithm specific arguments
     env_id: str = "Hopper-v4"
@@ -169,8 +171,8 @@ class SoftQNetwork(nn.Module):  # Q_psi(s, a), as in SAC
 
     def forward(self, x, a):
         x = torch.cat([x, a], 1)
-        x = F.relu(self.fc1(x))
-        x = F.relu(self.fc2(x))
+        x = F.relu(self.fc1(x), inplace=True)  # in place: a Linear's backward does not need its output
+        x = F.relu(self.fc2(x), inplace=True)
         x = self.fc3(x)
         return x
 
@@ -195,8 +197,8 @@ class Reconstructor(nn.Module):
         self.fc_logstd = nn.Linear(hidden_dim, z_dim(env))
 
     def forward(self, x):
-        x = F.relu(self.fc1(x))
-        x = F.relu(self.fc2(x))
+        x = F.relu(self.fc1(x), inplace=True)
+        x = F.relu(self.fc2(x), inplace=True)
         log_std = torch.tanh(self.fc_logstd(x))
         return self.fc_mean(x), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
 
@@ -233,28 +235,30 @@ class InterventionalActor(nn.Module):
 
     def forward(self, x, z):
         x = torch.cat([x, z], -1)
-        x = F.relu(self.fc1(x))
-        x = F.relu(self.fc2(x))
+        x = F.relu(self.fc1(x), inplace=True)
+        x = F.relu(self.fc2(x), inplace=True)
         mean = self.fc_mean(x)
         log_std = self.fc_logstd(x)
         log_std = torch.tanh(log_std)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
         return mean, log_std
 
-    def get_action(self, x, z, extra_z=None):
+    def get_action(self, x, z, extra_z=None, eps=None):
         """Alg. 1, second line: a ~ p_theta(. | s, z) for the drawn z (B, z_dim). Returns the action, log pi(a | do(s))
         (B, 1) and the deterministic action. With extra_z (K, B, z_dim), K more draws of the same z source, the
-        log-density is the (K+1)-sample bound; without, the paper's one-sample log p_theta(a | s, z)."""
+        log-density is the (K+1)-sample bound; without, the paper's one-sample log p_theta(a | s, z). eps: the N(0, 1)
+        draw (B, act_dim), drawn here when not given."""
         mean, log_std = self(x, z)
         std = log_std.exp()
-        normal = torch.distributions.Normal(mean, std)
-        x_t = normal.rsample()  # for reparameterization trick (mean + std * N(0,1))
+        eps = torch.randn_like(mean) if eps is None else eps
+        x_t = mean + std * eps  # for reparameterization trick, = Normal(mean, std).rsample()
         y_t = torch.tanh(x_t)
         action = y_t * self.action_scale + self.action_bias
-        log_prob = normal.log_prob(x_t).sum(-1)  # (B,)
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)  # = Normal(mean, std).log_prob(x_t), (B,)
         if extra_z is not None:
             mean_k, log_std_k = self(x.expand(len(extra_z), *x.shape), extra_z)  # (K, B, act_dim)
-            log_prob_k = torch.distributions.Normal(mean_k, log_std_k.exp()).log_prob(x_t).sum(-1)  # (K, B)
+            normal_k = torch.distributions.Normal(mean_k, log_std_k.exp(), validate_args=False)
+            log_prob_k = normal_k.log_prob(x_t).sum(-1)  # (K, B)
             log_prob = mixture_log_prob(torch.cat([log_prob[None], log_prob_k]))  # (B,)
         # Enforcing Action Bound (the same for every z_k: it depends on x_t only)
         log_prob = log_prob - torch.log(self.action_scale * (1 - y_t.pow(2)) + 1e-6).sum(-1)
@@ -328,6 +332,35 @@ def next_past(obs, next_obs, backdoor_actions, terminations, truncations):
             (~start[:, 0]).astype(np.float32))
 
 
+def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_actions, b_next_obs, b_dones,
+                b_rewards, eps, z_next):
+    """Soft Bellman residuals of both critics; eps is the N(0, 1) draw of the next actions, z_next (K+1, B, z_dim) the
+    pseudo-pasts of the next states."""
+    with torch.no_grad():
+        # target r + gamma (1 - d) [min Q'(s', a') - alpha log pi(a' | do(s'))], a' drawn by Alg. 1
+        next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, z_next[0], z_next[1:] if len(z_next) > 1 else None, eps)
+        qf1_next_target = qf1_target(b_next_obs, next_state_actions)
+        qf2_next_target = qf2_target(b_next_obs, next_state_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
+        next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (min_qf_next_target).view(-1)
+
+    qf1_a_values = qf1(b_obs, b_actions).view(-1)
+    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+    return qf1_loss + qf2_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values
+
+
+def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z):
+    """Lemma 1: SAC's policy loss with pi(. | do(s)) in place of pi(. | s), a drawn by Alg. 1 from the pseudo-pasts z
+    (K+1, B, z_dim); also log pi(a | do(s)) (detached)."""
+    pi, log_pi, _ = actor.get_action(b_obs, z[0], z[1:] if len(z) > 1 else None, eps)
+    qf1_pi = qf1(b_obs, pi)
+    qf2_pi = qf2(b_obs, pi)
+    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+    return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
+
+
 def final_observations(next_obs, infos):
     """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
     real_next_obs = next_obs.copy()
@@ -380,18 +413,22 @@ if __name__ == "__main__":
     qf2_target = SoftQNetwork(envs, args.hidden_dim).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
-    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.policy_lr)
-    recon_optimizer = optim.Adam(list(reconstructor.parameters()), lr=args.recon_lr)
+    q_params = list(qf1.parameters()) + list(qf2.parameters())  # a list: it is iterated more than once
+    q_target_params = list(qf1_target.parameters()) + list(qf2_target.parameters())
+    q_optimizer = optim.Adam(q_params, lr=args.q_lr, fused=True)  # fused: one kernel for all parameters
+    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.policy_lr, fused=True)
+    recon_optimizer = optim.Adam(list(reconstructor.parameters()), lr=args.recon_lr, fused=True)
 
     # Automatic entropy tuning
     if args.autotune:
         target_entropy = -torch.prod(torch.Tensor(envs.single_action_space.shape).to(device)).item()
         log_alpha = torch.zeros(1, requires_grad=True, device=device)
-        alpha = log_alpha.exp().item()
-        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+        alpha = log_alpha.exp().detach()  # a tensor: no host sync per update
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
-        alpha = args.alpha
+        alpha = torch.tensor(args.alpha, device=device)
+    if args.compile:
+        critic_loss, actor_loss_fn = torch.compile(critic_loss), torch.compile(actor_loss_fn)
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -407,7 +444,7 @@ if __name__ == "__main__":
     progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns, learning_start_time = [], [], None
     global_step, actor_loss, alpha_loss = 0, torch.tensor(float("nan")), torch.tensor(float("nan"))
-    causal_entropy = torch.tensor(float("nan"))
+    causal_entropy, compile_seconds = torch.tensor(float("nan")), None
 
     # TRY NOT TO MODIFY: start the game
     obs, _ = envs.reset(seed=args.seed)
@@ -419,9 +456,10 @@ if __name__ == "__main__":
         if global_step < args.learning_starts:
             actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
         else:
-            b = torch.Tensor(obs).to(device)
-            actions, _, _ = actor.get_action(b, sample_z(args.z_source, reconstructor, rb, b, 1)[0])  # Alg. 1
-            actions = actions.detach().cpu().numpy()
+            with torch.no_grad():
+                b = torch.Tensor(obs).to(device)
+                actions, _, _ = actor.get_action(b, sample_z(args.z_source, reconstructor, rb, b, 1)[0])  # Alg. 1
+            actions = actions.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -449,6 +487,7 @@ if __name__ == "__main__":
         # ALGO LOGIC: training.
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
+            update_start = time.time()
             b_obs, b_actions, b_next_obs, b_dones, b_rewards, b_prev_obs, b_prev_actions, b_has_prev = rb.sample(args.batch_size)
             # Backdoor Reconstructor: masked NLL of the real past, its own optimizer
             reconstructor_nll = reconstructor.nll(b_obs, torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev.view(-1))
@@ -456,20 +495,10 @@ if __name__ == "__main__":
             reconstructor_nll.backward()
             recon_optimizer.step()
 
-            with torch.no_grad():
-                # target r + gamma (1 - d) [min Q'(s', a') - alpha log pi(a' | do(s'))], a' drawn by Alg. 1
-                z_next = sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1)
-                next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, z_next[0], z_next[1:] if K else None)
-                qf1_next_target = qf1_target(b_next_obs, next_state_actions)
-                qf2_next_target = qf2_target(b_next_obs, next_state_actions)
-                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
-                next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
-
-            qf1_a_values = qf1(b_obs, b_actions).view(-1)
-            qf2_a_values = qf2(b_obs, b_actions).view(-1)
-            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-            qf_loss = qf1_loss + qf2_loss
+            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = critic_loss(
+                actor, qf1, qf2, qf1_target, qf2_target, alpha, args.gamma, b_obs, b_actions, b_next_obs, b_dones,
+                b_rewards, torch.randn(args.batch_size, act_dim, device=device),
+                sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1))
 
             # optimize the model
             q_optimizer.zero_grad()
@@ -477,38 +506,37 @@ if __name__ == "__main__":
             q_optimizer.step()
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
+                for p in q_params:  # the actor loss needs dQ/da only: no gradients for the critics' weights
+                    p.requires_grad_(False)
                 for _ in range(
                     args.policy_frequency
                 ):  # compensate for the delay by doing 'actor_update_interval' instead of 1
-                    # Lemma 1: SAC's objective with pi(. | do(s)) in place of pi(. | s)
-                    z = sample_z(args.z_source, reconstructor, rb, b_obs, K + 1)
-                    pi, log_pi, _ = actor.get_action(b_obs, z[0], z[1:] if K else None)
-                    causal_entropy = -log_pi.detach().mean()
-                    qf1_pi = qf1(b_obs, pi)
-                    qf2_pi = qf2(b_obs, pi)
-                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
-                    actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
+                    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs,
+                                                       torch.randn(args.batch_size, act_dim, device=device),
+                                                       sample_z(args.z_source, reconstructor, rb, b_obs, K + 1))
+                    causal_entropy = -log_pi.mean()
 
                     actor_optimizer.zero_grad()
                     actor_loss.backward()
                     actor_optimizer.step()
 
                     if args.autotune:
-                        with torch.no_grad():
-                            _, log_pi, _ = actor.get_action(b_obs, z[0], z[1:] if K else None)
+                        # on the log pi of this actor step, as SB3 (CleanRL draws it again after the step)
                         alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
-                        alpha = log_alpha.exp().item()
+                        alpha = log_alpha.exp().detach()
+                for p in q_params:
+                    p.requires_grad_(True)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:
-                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                with torch.no_grad():  # one fused Polyak step: target + tau (param - target) = tau param + (1 - tau) target
+                    torch._foreach_lerp_(q_target_params, q_params, args.tau)
+            if compile_seconds is None and args.compile and iteration % args.policy_frequency == 0:
+                compile_seconds = time.time() - update_start  # the first full update compiles both losses
 
             if iteration % 100 == 0:
                 writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
@@ -517,7 +545,7 @@ if __name__ == "__main__":
                 writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
                 writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
-                writer.add_scalar("losses/alpha", alpha, global_step)
+                writer.add_scalar("losses/alpha", alpha.item(), global_step)
                 writer.add_scalar("losses/reconstructor_nll", reconstructor_nll.item(), global_step)
                 writer.add_scalar("losses/causal_entropy", causal_entropy.item(), global_step)
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
@@ -539,6 +567,7 @@ if __name__ == "__main__":
         if learning_start_time else None,
         "train": {"episodes": len(train_returns), "last_returns": train_returns[-10:],
                   "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
+        "compile_seconds": compile_seconds,
     }
     # a late failure must not lose the run: weights first, then the evaluation, and the summary either way
     if args.save_model:

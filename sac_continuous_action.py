@@ -8,6 +8,7 @@ scales written to ``runs/{run_name}/summary.json``.
 
     python sac_continuous_action.py --env-id Hopper-v4 --total-timesteps 100000
 """
+import math
 import os
 import random
 import time
@@ -51,6 +52,8 @@ class Args:
     """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
     progress: bool = True
     """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
+    compile: bool = False
+    """torch.compile the critic and actor losses (the first updates compile: summary.json's compile_seconds)"""
 
     # Algorithm specific arguments
     env_id: str = "Hopper-v4"
@@ -154,8 +157,8 @@ class SoftQNetwork(nn.Module):
 
     def forward(self, x, a):
         x = torch.cat([x, a], 1)
-        x = F.relu(self.fc1(x))
-        x = F.relu(self.fc2(x))
+        x = F.relu(self.fc1(x), inplace=True)  # in place: a Linear's backward does not need its output
+        x = F.relu(self.fc2(x), inplace=True)
         x = self.fc3(x)
         return x
 
@@ -177,22 +180,23 @@ class Actor(nn.Module):
         self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, x):
-        x = F.relu(self.fc1(x))
-        x = F.relu(self.fc2(x))
+        x = F.relu(self.fc1(x), inplace=True)
+        x = F.relu(self.fc2(x), inplace=True)
         mean = self.fc_mean(x)
         log_std = self.fc_logstd(x)
         log_std = torch.tanh(log_std)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
         return mean, log_std
 
-    def get_action(self, x):
+    def get_action(self, x, eps=None):
+        """eps: the N(0, 1) draw (B, act_dim), drawn here when not given."""
         mean, log_std = self(x)
         std = log_std.exp()
-        normal = torch.distributions.Normal(mean, std)
-        x_t = normal.rsample()  # for reparameterization trick (mean + std * N(0,1))
+        eps = torch.randn_like(mean) if eps is None else eps
+        x_t = mean + std * eps  # for reparameterization trick, = Normal(mean, std).rsample()
         y_t = torch.tanh(x_t)
         action = y_t * self.action_scale + self.action_bias
-        log_prob = normal.log_prob(x_t)
+        log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)  # = Normal(mean, std).log_prob(x_t)
         # Enforcing Action Bound
         log_prob -= torch.log(self.action_scale * (1 - y_t.pow(2)) + 1e-6)
         log_prob = log_prob.sum(1, keepdim=True)
@@ -223,6 +227,32 @@ class ReplayBuffer:
         idx = self.rng.integers(0, self.size if self.full else self.pos, size=batch_size)
         return [torch.from_numpy(a[idx]).to(self.device) for a in (self.obs, self.actions, self.next_obs,
                                                                   self.dones, self.rewards)]
+
+
+def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_actions, b_next_obs, b_dones,
+                b_rewards, eps):
+    """Soft Bellman residuals of both critics; eps is the N(0, 1) draw of the next actions."""
+    with torch.no_grad():
+        next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, eps)
+        qf1_next_target = qf1_target(b_next_obs, next_state_actions)
+        qf2_next_target = qf2_target(b_next_obs, next_state_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
+        next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (min_qf_next_target).view(-1)
+
+    qf1_a_values = qf1(b_obs, b_actions).view(-1)
+    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+    return qf1_loss + qf2_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values
+
+
+def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps):
+    """SAC's policy loss E[alpha log pi(a|s) - min Q(s, a)], a = actor's sample; also log pi (detached)."""
+    pi, log_pi, _ = actor.get_action(b_obs, eps)
+    qf1_pi = qf1(b_obs, pi)
+    qf2_pi = qf2(b_obs, pi)
+    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+    return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
 
 
 def final_observations(next_obs, infos):
@@ -275,17 +305,21 @@ if __name__ == "__main__":
     qf2_target = SoftQNetwork(envs, args.hidden_dim).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
-    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.policy_lr)
+    q_params = list(qf1.parameters()) + list(qf2.parameters())  # a list: it is iterated more than once
+    q_target_params = list(qf1_target.parameters()) + list(qf2_target.parameters())
+    q_optimizer = optim.Adam(q_params, lr=args.q_lr, fused=True)  # fused: one kernel for all parameters
+    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.policy_lr, fused=True)
 
     # Automatic entropy tuning
     if args.autotune:
         target_entropy = -torch.prod(torch.Tensor(envs.single_action_space.shape).to(device)).item()
         log_alpha = torch.zeros(1, requires_grad=True, device=device)
-        alpha = log_alpha.exp().item()
-        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr)
+        alpha = log_alpha.exp().detach()  # a tensor: no host sync per update
+        a_optimizer = optim.Adam([log_alpha], lr=args.q_lr, fused=True)
     else:
-        alpha = args.alpha
+        alpha = torch.tensor(args.alpha, device=device)
+    if args.compile:
+        critic_loss, actor_loss_fn = torch.compile(critic_loss), torch.compile(actor_loss_fn)
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
 
@@ -297,6 +331,7 @@ if __name__ == "__main__":
     progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns, learning_start_time = [], [], None
     global_step, actor_loss, alpha_loss = 0, torch.tensor(float("nan")), torch.tensor(float("nan"))
+    compile_seconds = None
 
     # TRY NOT TO MODIFY: start the game
     obs, _ = envs.reset(seed=args.seed)
@@ -306,8 +341,9 @@ if __name__ == "__main__":
         if global_step < args.learning_starts:
             actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
         else:
-            actions, _, _ = actor.get_action(torch.Tensor(obs).to(device))
-            actions = actions.detach().cpu().numpy()
+            with torch.no_grad():
+                actions, _, _ = actor.get_action(torch.Tensor(obs).to(device))
+            actions = actions.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -330,19 +366,11 @@ if __name__ == "__main__":
         # ALGO LOGIC: training.
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
+            update_start = time.time()
             b_obs, b_actions, b_next_obs, b_dones, b_rewards = rb.sample(args.batch_size)
-            with torch.no_grad():
-                next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs)
-                qf1_next_target = qf1_target(b_next_obs, next_state_actions)
-                qf2_next_target = qf2_target(b_next_obs, next_state_actions)
-                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
-                next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
-
-            qf1_a_values = qf1(b_obs, b_actions).view(-1)
-            qf2_a_values = qf2(b_obs, b_actions).view(-1)
-            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-            qf_loss = qf1_loss + qf2_loss
+            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = critic_loss(
+                actor, qf1, qf2, qf1_target, qf2_target, alpha, args.gamma, b_obs, b_actions, b_next_obs, b_dones,
+                b_rewards, torch.randn(args.batch_size, act_dim, device=device))
 
             # optimize the model
             q_optimizer.zero_grad()
@@ -350,35 +378,35 @@ if __name__ == "__main__":
             q_optimizer.step()
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
+                for p in q_params:  # the actor loss needs dQ/da only: no gradients for the critics' weights
+                    p.requires_grad_(False)
                 for _ in range(
                     args.policy_frequency
                 ):  # compensate for the delay by doing 'actor_update_interval' instead of 1
-                    pi, log_pi, _ = actor.get_action(b_obs)
-                    qf1_pi = qf1(b_obs, pi)
-                    qf2_pi = qf2(b_obs, pi)
-                    min_qf_pi = torch.min(qf1_pi, qf2_pi)
-                    actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
+                    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs,
+                                                       torch.randn(args.batch_size, act_dim, device=device))
 
                     actor_optimizer.zero_grad()
                     actor_loss.backward()
                     actor_optimizer.step()
 
                     if args.autotune:
-                        with torch.no_grad():
-                            _, log_pi, _ = actor.get_action(b_obs)
+                        # on the log pi of this actor step, as SB3 (CleanRL draws it again after the step)
                         alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
 
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()
-                        alpha = log_alpha.exp().item()
+                        alpha = log_alpha.exp().detach()
+                for p in q_params:
+                    p.requires_grad_(True)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:
-                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                with torch.no_grad():  # one fused Polyak step: target + tau (param - target) = tau param + (1 - tau) target
+                    torch._foreach_lerp_(q_target_params, q_params, args.tau)
+            if compile_seconds is None and args.compile and iteration % args.policy_frequency == 0:
+                compile_seconds = time.time() - update_start  # the first full update compiles both losses
 
             if iteration % 100 == 0:
                 writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
@@ -387,7 +415,7 @@ if __name__ == "__main__":
                 writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
                 writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
-                writer.add_scalar("losses/alpha", alpha, global_step)
+                writer.add_scalar("losses/alpha", alpha.item(), global_step)
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
                 if args.autotune:
                     writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
@@ -407,6 +435,7 @@ if __name__ == "__main__":
         if learning_start_time else None,
         "train": {"episodes": len(train_returns), "last_returns": train_returns[-10:],
                   "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
+        "compile_seconds": compile_seconds,
     }
     # a late failure must not lose the run: weights first, then the evaluation, and the summary either way
     if args.save_model:

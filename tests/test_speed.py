@@ -1,0 +1,176 @@
+"""The optimised updates of SAC and DoSAC (closed-form log-density, in-place ReLU, fused Adam, frozen critics in
+the actor step, one fused Polyak step, optional torch.compile) against a straightforward reference on a fixed batch."""
+import math
+from types import SimpleNamespace
+
+import gymnasium as gym
+import pytest
+import torch
+import torch.nn.functional as F
+
+import dosac_continuous_action as dosac
+import sac_continuous_action as sac
+
+B, OBS, ACT = 64, 5, 2
+ENV = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (OBS,)),
+                      single_action_space=gym.spaces.Box(-2.0, 2.0, (ACT,)))
+
+
+def ref_mlp(net, x):
+    """CleanRL's forward, out of place, from the module's own weights."""
+    x = F.relu(F.linear(x, net.fc1.weight, net.fc1.bias))
+    return F.relu(F.linear(x, net.fc2.weight, net.fc2.bias))
+
+
+def ref_q(qf, x, a):
+    return F.linear(ref_mlp(qf, torch.cat([x, a], 1)), qf.fc3.weight, qf.fc3.bias)
+
+
+def ref_mean_log_std(actor, x):
+    h = ref_mlp(actor, x)
+    log_std = torch.tanh(F.linear(h, actor.fc_logstd.weight, actor.fc_logstd.bias))
+    log_std = sac.LOG_STD_MIN + 0.5 * (sac.LOG_STD_MAX - sac.LOG_STD_MIN) * (log_std + 1)
+    return F.linear(h, actor.fc_mean.weight, actor.fc_mean.bias), log_std
+
+
+def ref_action(actor, mean, log_std, eps, extra=None):
+    """CleanRL's get_action with torch.distributions, given the N(0, 1) draw; extra: (K, B, act) means / log-stds."""
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    x_t = mean + log_std.exp() * eps
+    y_t = torch.tanh(x_t)
+    log_prob = normal.log_prob(x_t).sum(1)
+    if extra is not None:
+        lp_k = torch.distributions.Normal(extra[0], extra[1].exp()).log_prob(x_t).sum(-1)
+        log_prob = torch.logsumexp(torch.cat([log_prob[None], lp_k]), 0) - math.log(len(lp_k) + 1)
+    log_prob = log_prob - torch.log(actor.action_scale * (1 - y_t.pow(2)) + 1e-6).sum(1)
+    return y_t * actor.action_scale + actor.action_bias, log_prob.unsqueeze(1)
+
+
+def batch(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(B, OBS, generator=g), torch.rand(B, ACT, generator=g) * 4 - 2, torch.randn(B, OBS, generator=g),
+            (torch.rand(B, 1, generator=g) < 0.1).float(), torch.randn(B, 1, generator=g))
+
+
+def sac_nets(module, actor_cls):
+    torch.manual_seed(0)
+    return actor_cls(ENV, 32), *[module.SoftQNetwork(ENV, 32) for _ in range(4)]
+
+
+def reference_critic_loss(actor_action, qf1, qf2, qf1_t, qf2_t, alpha, gamma, obs, act, next_obs, dones, rewards):
+    next_a, next_lp = actor_action(next_obs)
+    min_q = torch.min(ref_q(qf1_t, next_obs, next_a), ref_q(qf2_t, next_obs, next_a)) - alpha * next_lp
+    y = (rewards.flatten() + (1 - dones.flatten()) * gamma * min_q.view(-1)).detach()
+    return F.mse_loss(ref_q(qf1, obs, act).view(-1), y) + F.mse_loss(ref_q(qf2, obs, act).view(-1), y)
+
+
+def test_sac_losses_match_reference():
+    """Test that SAC's critic and actor losses and log pi equal CleanRL's computation on a fixed batch and draw."""
+    actor, qf1, qf2, qf1_t, qf2_t = sac_nets(sac, sac.Actor)
+    obs, act, next_obs, dones, rewards = batch()
+    eps, alpha = torch.randn(B, ACT), torch.tensor(0.2)
+    ours = sac.critic_loss(actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards, eps)[0]
+    ref = reference_critic_loss(lambda o: ref_action(actor, *ref_mean_log_std(actor, o), eps),
+                                qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards)
+    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-5)
+    loss, log_pi = sac.actor_loss_fn(actor, qf1, qf2, alpha, obs, eps)
+    pi, ref_lp = ref_action(actor, *ref_mean_log_std(actor, obs), eps)
+    torch.testing.assert_close(log_pi, ref_lp, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(loss, (alpha * ref_lp - torch.min(ref_q(qf1, obs, pi), ref_q(qf2, obs, pi))).mean(),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_frozen_critics_and_fused_steps_match_plain_update():
+    """Test that the optimised sequence (fused Adam, critics frozen in the actor step, foreach Polyak) leaves the same
+    parameters as plain Adam, unfrozen critics and a per-tensor Polyak loop; and that freezing is undone after."""
+    results = []
+    for optimised in (True, False):
+        actor, qf1, qf2, qf1_t, qf2_t = sac_nets(sac, sac.Actor)
+        q_params, qt_params = list(qf1.parameters()) + list(qf2.parameters()), list(qf1_t.parameters()) + list(qf2_t.parameters())
+        q_opt = torch.optim.Adam(q_params, lr=1e-3, fused=optimised)
+        a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3, fused=optimised)
+        alpha = torch.tensor(0.2)
+        for step in range(3):
+            obs, act, next_obs, dones, rewards = batch(step)
+            g = torch.Generator().manual_seed(100 + step)
+            loss = sac.critic_loss(actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards,
+                                   torch.randn(B, ACT, generator=g))[0]
+            q_opt.zero_grad()
+            loss.backward()
+            q_opt.step()
+            critic_grads = [p.grad.clone() for p in q_params]
+            if optimised:
+                for p in q_params:
+                    p.requires_grad_(False)
+            actor_loss, _ = sac.actor_loss_fn(actor, qf1, qf2, alpha, obs, torch.randn(B, ACT, generator=g))
+            a_opt.zero_grad()
+            actor_loss.backward()
+            a_opt.step()
+            if optimised:
+                for p in q_params:
+                    p.requires_grad_(True)
+                for p, g0 in zip(q_params, critic_grads):  # the actor step did not touch the critics' gradients
+                    assert torch.equal(p.grad, g0)
+                with torch.no_grad():
+                    torch._foreach_lerp_(qt_params, q_params, 0.005)
+            else:
+                for p, t in zip(q_params, qt_params):
+                    t.data.copy_(0.005 * p.data + 0.995 * t.data)
+        assert all(p.requires_grad for p in q_params)
+        results.append([p.detach().clone() for net in (actor, qf1, qf2, qf1_t, qf2_t) for p in net.parameters()])
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [0, 4])
+def test_dosac_losses_match_reference(k):
+    """Test that DoSAC's critic and actor losses equal a plain computation of Alg. 1 and the (K+1)-sample bound."""
+    torch.manual_seed(0)
+    actor = dosac.InterventionalActor(ENV, 32)
+    qf1, qf2, qf1_t, qf2_t = [dosac.SoftQNetwork(ENV, 32) for _ in range(4)]
+    obs, act, next_obs, dones, rewards = batch()
+    eps, alpha = torch.randn(B, ACT), torch.tensor(0.2)
+    z_dim = OBS + ACT
+    z_next, z = torch.randn(k + 1, B, z_dim), torch.randn(k + 1, B, z_dim)
+
+    def ref_actor(o, zs):
+        def mean_log_std(zk):
+            return ref_mean_log_std(actor, torch.cat([o, zk], -1))
+        extra = None
+        if k:
+            ms = [mean_log_std(zk) for zk in zs[1:]]
+            extra = (torch.stack([m for m, _ in ms]), torch.stack([s for _, s in ms]))
+        return ref_action(actor, *mean_log_std(zs[0]), eps, extra)
+
+    ours = dosac.critic_loss(actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards, eps, z_next)[0]
+    ref = reference_critic_loss(lambda o: ref_actor(o, z_next), qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act,
+                                next_obs, dones, rewards)
+    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-5)
+    loss, log_pi = dosac.actor_loss_fn(actor, qf1, qf2, alpha, obs, eps, z)
+    pi, ref_lp = ref_actor(obs, z)
+    torch.testing.assert_close(log_pi, ref_lp, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(loss, (alpha * ref_lp - torch.min(ref_q(qf1, obs, pi), ref_q(qf2, obs, pi))).mean(),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_compiled_losses_match_eager():
+    """Test that torch.compile of SAC's losses (--compile) gives the eager values and gradients."""
+    try:
+        compiled_critic, compiled_actor = torch.compile(sac.critic_loss), torch.compile(sac.actor_loss_fn)
+        actor, qf1, qf2, qf1_t, qf2_t = sac_nets(sac, sac.Actor)
+        obs, act, next_obs, dones, rewards = batch()
+        eps, alpha = torch.randn(B, ACT), torch.tensor(0.2)
+        args = (actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards, eps)
+        compiled = compiled_critic(*args)[0]
+    except Exception as e:  # no C++ toolchain for inductor, say
+        pytest.skip(f"torch.compile is not available here: {type(e).__name__}: {e}")
+    eager = sac.critic_loss(*args)[0]
+    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    grads = []
+    for loss in (compiled, eager):
+        qf1.zero_grad()
+        loss.backward()
+        grads.append(qf1.fc1.weight.grad.clone())
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(compiled_actor(actor, qf1, qf2, alpha, obs, eps)[0],
+                               sac.actor_loss_fn(actor, qf1, qf2, alpha, obs, eps)[0], rtol=1e-5, atol=1e-5)
