@@ -14,6 +14,7 @@ marginal the backdoor formula asks for).
 import math
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass
 
@@ -55,6 +56,10 @@ class Args:
     """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
     progress: bool = True
     """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
+    checkpoint_frequency: int = 100000
+    """write runs/{run_name}/checkpoint.pt every this many steps (0: only on SIGTERM / SIGINT)"""
+    resume: bool = True
+    """continue from runs/{run_name}/checkpoint.pt when there is one (--no-resume starts over)"""
     compile: bool = False
     """torch.compile the critic and actor losses (the first updates compile: summary.json's compile_seconds)"""
 
@@ -291,6 +296,16 @@ class ReplayBuffer:
             self.pos = (self.pos + 1) % self.size
             self.full = self.full or self.pos == 0
 
+    def state_dict(self):
+        n = self.size if self.full else self.pos
+        arrays = {k: v[:n].copy() for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        return {"arrays": arrays, "pos": self.pos, "full": self.full, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state):
+        for k, v in state["arrays"].items():
+            getattr(self, k)[: len(v)] = v
+        self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
+
     def sample(self, batch_size):
         idx = self.rng.integers(0, self.size if self.full else self.pos, size=batch_size)
         return [torch.from_numpy(a[idx]).to(self.device) for a in (self.obs, self.actions, self.next_obs,
@@ -380,7 +395,10 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, monitor_gym=True, save_code=True)
-    writer = SummaryWriter(run_dir)
+    ckpt = confounding.Checkpointer(run_dir, args, __file__)
+    resume_state = ckpt.load()  # None: a fresh start
+    # resuming, hide the events an interrupted run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=resume_state["loop"]["global_step"] if resume_state else None)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
@@ -440,6 +458,11 @@ if __name__ == "__main__":
         x = torch.as_tensor(x, dtype=torch.float32, device=device)
         return actor.get_action(x, reconstructor(x)[0])[2].cpu().numpy()
 
+    objects = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target,
+               "reconstructor": reconstructor, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer,
+               "recon_optimizer": recon_optimizer, "rb": rb}
+    if args.autotune:
+        objects |= {"log_alpha": log_alpha, "a_optimizer": a_optimizer}
     start_time = time.time()
     progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns, learning_start_time = [], [], None
@@ -450,7 +473,15 @@ if __name__ == "__main__":
     obs, _ = envs.reset(seed=args.seed)
     # the past at an episode start: (s_0, 0), masked (method notes, section 3)
     prev_obs, prev_actions, has_prev = obs.copy(), np.zeros((args.num_envs, act_dim), np.float32), np.zeros(args.num_envs, np.float32)
-    for iteration in range(args.total_timesteps // args.num_envs):
+    start_iteration, elapsed_before = 0, 0.0
+    if resume_state:
+        loop = ckpt.restore(objects, envs, resume_state)
+        start_iteration, elapsed_before, obs = loop["iteration"], loop["elapsed"], loop["obs"]
+        train_returns, eval_history = loop["train_returns"], loop["eval_history"]
+        prev_obs, prev_actions, has_prev = loop["prev_obs"], loop["prev_actions"], loop["has_prev"]
+        if args.autotune:
+            alpha = log_alpha.exp().detach()
+    for iteration in range(start_iteration, args.total_timesteps // args.num_envs):
         global_step = iteration * args.num_envs
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
@@ -555,13 +586,23 @@ if __name__ == "__main__":
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
             confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history)
         progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
+        if ckpt.due(global_step + args.num_envs):  # at the end of a step: what it captures resumes exactly
+            ckpt.save(ckpt.capture(objects, envs, iteration=iteration + 1, global_step=global_step + args.num_envs,
+                                   obs=obs, train_returns=train_returns, eval_history=eval_history, prev_obs=prev_obs, prev_actions=prev_actions, has_prev=has_prev, 
+                                   elapsed=elapsed_before + time.time() - start_time), global_step + args.num_envs)
+            if ckpt.stop_requested:
+                progress.close()
+                writer.close()
+                envs.close()
+                sys.exit(confounding.EXIT_INTERRUPTED)
 
     global_step = args.total_timesteps // args.num_envs * args.num_envs
     progress.close()
-    wall_time = time.time() - start_time
+    wall_time = elapsed_before + time.time() - start_time
     fields = {
         "global_step": global_step,
         "wall_time": wall_time,
+        "checkpoints": ckpt.report(),
         "sps": global_step / wall_time,
         "sps_learning": (global_step - learning_start_time[1]) / (time.time() - learning_start_time[0])
         if learning_start_time else None,
@@ -581,6 +622,7 @@ if __name__ == "__main__":
             fields["lq"] = confounding.lq_report(policy, args, envs)
     finally:
         path = confounding.write_summary(run_dir, args, **fields)
+        ckpt.remove()  # complete: the summary holds the results
         envs.close()
         writer.close()
     print(f"clean {fields['eval']['clean']['mean']:.1f}  confounded {fields['eval']['confounded']['mean']:.1f}  "

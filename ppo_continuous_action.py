@@ -12,6 +12,7 @@ written to ``runs/{run_name}/summary.json``.
 """
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass
 
@@ -53,6 +54,11 @@ class Args:
     """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
     progress: bool = True
     """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
+    checkpoint_frequency: int = 100000
+    """write runs/{run_name}/checkpoint.pt every this many steps, at the end of a rollout's update (0: only on
+    SIGTERM / SIGINT, which wait for the end of the current rollout)"""
+    resume: bool = True
+    """continue from runs/{run_name}/checkpoint.pt when there is one (--no-resume starts over)"""
 
     # Algorithm specific arguments
     env_id: str = "HalfCheetah-v4"
@@ -254,7 +260,10 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, monitor_gym=True, save_code=True)
-    writer = SummaryWriter(run_dir)
+    ckpt = confounding.Checkpointer(run_dir, args, __file__)
+    resume_state = ckpt.load()  # None: a fresh start
+    # resuming, hide the events an interrupted run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=resume_state["loop"]["global_step"] if resume_state else None)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
@@ -306,8 +315,15 @@ if __name__ == "__main__":
     next_obs = agent.normalize(next_obs_raw)
     next_done = torch.zeros(args.num_envs).to(device)
     discounted_return = np.zeros(args.num_envs)  # for reward normalisation (gymnasium's NormalizeReward)
+    objects = {"agent": agent, "optimizer": optimizer}  # the agent holds the normalisation statistics
+    start_iteration, elapsed_before = 1, 0.0
+    if resume_state:
+        loop = ckpt.restore(objects, envs, resume_state)
+        start_iteration, elapsed_before, global_step = loop["iteration"], loop["elapsed"], loop["global_step"]
+        next_obs, next_done, discounted_return = loop["next_obs"], loop["next_done"], loop["discounted_return"]
+        train_returns, eval_history = loop["train_returns"], loop["eval_history"]
 
-    for iteration in range(1, num_iterations + 1):
+    for iteration in range(start_iteration, num_iterations + 1):
         # Annealing the rate if instructed to do so.
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / num_iterations
@@ -444,12 +460,23 @@ if __name__ == "__main__":
         if args.eval_frequency and global_step // args.eval_frequency > (global_step - batch_size) // args.eval_frequency:
             confounding.periodic_evaluation(policy, args, writer, global_step, eval_history)
         progress.update(global_step, train_returns[-1] if train_returns else None)
+        if ckpt.due(global_step):  # at the end of an update: what it captures resumes exactly
+            ckpt.save(ckpt.capture(objects, envs, iteration=iteration + 1, global_step=global_step, next_obs=next_obs,
+                                   next_done=next_done, discounted_return=discounted_return,
+                                   train_returns=train_returns, eval_history=eval_history,
+                                   elapsed=elapsed_before + time.time() - start_time), global_step)
+            if ckpt.stop_requested:
+                progress.close()
+                writer.close()
+                envs.close()
+                sys.exit(confounding.EXIT_INTERRUPTED)
 
     progress.close()
-    wall_time = time.time() - start_time
+    wall_time = elapsed_before + time.time() - start_time
     fields = {
         "global_step": global_step,
         "wall_time": wall_time,
+        "checkpoints": ckpt.report(),
         "sps": global_step / wall_time,
         "train": {"episodes": len(train_returns), "last_returns": train_returns[-10:],
                   "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
@@ -467,6 +494,7 @@ if __name__ == "__main__":
             fields["lq"] = confounding.lq_report(policy, args, envs)
     finally:
         path = confounding.write_summary(run_dir, args, **fields)
+        ckpt.remove()  # complete: the summary holds the results
         envs.close()
         writer.close()
     print(f"clean {fields['eval']['clean']['mean']:.1f}  confounded {fields['eval']['confounded']['mean']:.1f}  "

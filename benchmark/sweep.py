@@ -1,8 +1,8 @@
 """Sweeps algorithms x env ids x seeds, locally (N one-thread runs at a time) or as one SLURM job array.
 
 Each run lands in runs/{name}/{env_id}__{algo}__{seed}/ with a log in runs/{name}/logs/. A run whose summary.json
-exists is skipped, so a stopped sweep restarts where it was; a failed run does not stop the others, and the sweep
-exits non-zero naming the failures. Named experiments reproduce the paper's protocol (Tables 1-2, the appendix
+exists is skipped and an unfinished one resumes from its checkpoint, so a stopped sweep restarts where it was; a
+failed run does not stop the others, and the sweep exits non-zero naming the failures. Named experiments reproduce the paper's protocol (Tables 1-2, the appendix
 tables, Fig. 4) at its budget, or at --total-timesteps.
 """
 import argparse
@@ -72,14 +72,20 @@ def is_done(run_name):
     return (Path("runs") / run_name / "summary.json").is_file()
 
 
+def clear_unresumable(run_name):
+    """An unfinished attempt without a checkpoint starts afresh (rather than mix two runs' events); one with a
+    checkpoint is left for the script to resume."""
+    run_dir = Path("runs") / run_name
+    if run_dir.exists() and not (run_dir / "checkpoint.pt.sum").exists() and not (run_dir / "checkpoint.prev.pt.sum").exists():
+        shutil.rmtree(run_dir)
+
+
 def run_local(run, env):
     run_name, log, cmd = run
-    run_dir = Path("runs") / run_name
-    if run_dir.exists():  # an unfinished earlier attempt: start it afresh rather than mix two runs' events
-        shutil.rmtree(run_dir)
+    clear_unresumable(run_name)
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    with open(log, "w") as f:
+    with open(log, "a") as f:  # appended: a resumed run's log follows its interrupted part
         rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
     return run_name, rc, time.time() - start
 
@@ -100,7 +106,7 @@ def render_slurm(args, todo):
     template = (ROOT / "benchmark" / "slurm_template.sbatch").read_text()
     extra = [f"#SBATCH --partition={args.partition}"] if args.partition else []
     extra += [f"#SBATCH --mem={args.mem}"] if args.mem else []
-    commands = [shlex.quote(f"{shlex.join(cmd)} > {shlex.quote(str(log))} 2>&1") for _, log, cmd in todo]
+    commands = [shlex.quote(f"{shlex.join(cmd)} >> {shlex.quote(str(log))} 2>&1") for _, log, cmd in todo]
     fill = {
         "job_name": args.name.replace("/", "_"),
         "array": f"0-{len(todo) - 1}%{args.concurrency or args.workers}",
@@ -125,8 +131,8 @@ def slurm(args, todo):
         return []
     path = Path("runs") / args.name / "sweep.sbatch"
     (path.parent / "logs").mkdir(parents=True, exist_ok=True)
-    for run_name, _, _ in todo:  # as locally: unfinished attempts start afresh
-        shutil.rmtree(Path("runs") / run_name, ignore_errors=True)
+    for run_name, _, _ in todo:  # as locally: unfinished attempts resume, or start afresh without a checkpoint
+        clear_unresumable(run_name)
     path.write_text(script)
     cmd = ["sbatch", "--parsable", *(["--wait"] if args.wait else []), str(path)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -202,7 +208,7 @@ def main(argv=None):
         return 0
     if args.dry_run and not args.slurm:
         for _, log, cmd in todo:
-            print(f"{shlex.join(cmd)} > {shlex.quote(str(log))} 2>&1")
+            print(f"{shlex.join(cmd)} >> {shlex.quote(str(log))} 2>&1")
         return 0
     failed = slurm(args, todo) if args.slurm else local(args, todo)
     if failed:

@@ -1,0 +1,137 @@
+"""Long runs survive interruption: SIGTERM mid-run checkpoints and exits 75, a rerun resumes to the same numbers as an
+uninterrupted run; damaged checkpoints are detected; other flags are refused; a killed sweep resumes its runs."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, TINY_FLAGS, read_summary, run_script
+from test_benchmark import SWEEP, sweep
+
+EXIT_INTERRUPTED = 75
+CASES = {
+    "sac_continuous_action.py": ["--env-id", "Pendulum-v1", "--total-timesteps", "900"],
+    "dosac_continuous_action.py": ["--env-id", "Hopper-v4", "--confounder", "ar1", "--n-pseudo-past", "2",
+                                   "--z-source", "buffer", "--total-timesteps", "900"],
+    "ppo_continuous_action.py": ["--env-id", "Pendulum-v1", "--total-timesteps", "1024"],
+}
+
+
+def flags(script):
+    return [*TINY_FLAGS[script], *CASES[script], "--checkpoint-frequency", "100"]
+
+
+def interrupt(script, args, run_name, cwd):
+    """Starts the run, sends SIGTERM once its first checkpoint exists, and returns the process's exit status."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, str(ROOT / script), *args, "--run-name", run_name], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    marker = Path(cwd) / "runs" / run_name / "checkpoint.pt.sum"
+    deadline = time.time() + 120
+    while not marker.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err
+
+
+def numbers(summary):
+    return summary["train"], summary["eval"]["clean"], summary["eval"]["confounded"], summary["eval"]["sweep"], \
+        summary["eval"]["periodic"]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    """Each case run once without interruption (writing checkpoints all the same)."""
+    cwd = tmp_path_factory.mktemp("straight")
+    for script in CASES:
+        run_script(script, *flags(script), "--run-name", f"straight_{script}", cwd=cwd)
+    return cwd
+
+
+@pytest.mark.parametrize("script", CASES)
+def test_sigterm_then_resume_gives_the_same_numbers(script, straight, tmp_path):
+    """Test that SIGTERM mid-run writes a checkpoint and exits 75, and the rerun resumes to identical numbers."""
+    rc, err = interrupt(script, flags(script), "run", tmp_path)
+    assert rc == EXIT_INTERRUPTED, err
+    assert "SIGTERM: checkpointing" in err and not (tmp_path / "runs/run/summary.json").exists()
+    step = json.loads((tmp_path / "runs/run/checkpoint.pt.sum").read_text())["global_step"]
+    assert 0 < step < int(CASES[script][-1])
+    proc = run_script(script, *flags(script), "--run-name", "run", cwd=tmp_path)
+    assert f"resuming from runs/run/checkpoint.pt at step {step}" in proc.stderr
+    resumed, reference = read_summary(tmp_path, "run"), read_summary(straight, f"straight_{script}")
+    assert numbers(resumed) == numbers(reference)
+    assert resumed["checkpoints"]["envs_restored"] == [True]
+    assert not (tmp_path / "runs/run/checkpoint.pt").exists()  # removed once the summary is written
+
+
+def test_damaged_checkpoint_falls_back_then_refuses_then_starts_clean(straight, tmp_path):
+    """Test that a truncated latest checkpoint is detected and the previous one used (same final numbers); with both
+    damaged the run refuses with one line; --no-resume then starts clean and also ends with the same numbers."""
+    script = "sac_continuous_action.py"
+    rc, _ = interrupt(script, flags(script), "run", tmp_path)
+    assert rc == EXIT_INTERRUPTED
+    runs = tmp_path / "runs" / "run"
+    backup = tmp_path / "backup"
+    shutil.copytree(runs, backup)
+    latest = runs / "checkpoint.pt"
+    latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])
+    if not (runs / "checkpoint.prev.pt").exists():
+        pytest.skip("the signal came before a second checkpoint was written")
+    proc = run_script(script, *flags(script), "--run-name", "run", cwd=tmp_path)
+    assert "checkpoint.pt is not usable: size" in proc.stderr and "resuming from runs/run/checkpoint.prev.pt" in proc.stderr
+    assert numbers(read_summary(tmp_path, "run")) == numbers(read_summary(straight, f"straight_{script}"))
+
+    shutil.rmtree(runs)
+    shutil.copytree(backup, runs)
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        data = bytearray((runs / name).read_bytes())
+        data[len(data) // 2] ^= 0xFF  # one flipped byte: same size, wrong CRC
+        (runs / name).write_bytes(bytes(data))
+    proc = run_script(script, *flags(script), "--run-name", "run", cwd=tmp_path, check=False)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "CRC-32 mismatch" in proc.stderr
+    assert len(errors) == 1 and "no valid checkpoint left" in errors[0] and "--no-resume" in errors[0]
+    proc = run_script(script, *flags(script), "--run-name", "run", "--no-resume", cwd=tmp_path)
+    assert "starting over" in proc.stderr
+    assert numbers(read_summary(tmp_path, "run")) == numbers(read_summary(straight, f"straight_{script}"))
+
+
+def test_checkpoint_of_other_flags_is_refused(tmp_path):
+    """Test that resuming with other flags (a wider network) is refused with one line, before anything is loaded."""
+    script = "sac_continuous_action.py"
+    rc, _ = interrupt(script, flags(script), "run", tmp_path)
+    assert rc == EXIT_INTERRUPTED
+    proc = run_script(script, *flags(script), "--hidden-dim", "64", "--run-name", "run", cwd=tmp_path, check=False)
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(errors) == 1 and "other flags (--hidden-dim 32, not 64)" in errors[0]
+
+
+def test_killed_sweep_resumes_its_runs(tmp_path):
+    """Test that a local sweep killed in the middle and rerun finishes every run, none started over from zero."""
+    args = [*SWEEP[:5], "--seeds", "1", "--workers", "1", "--name", "k", "--", *TINY_FLAGS["td3_continuous_action.py"],
+            "--total-timesteps", "1500", "--checkpoint-frequency", "100"]
+    env = dict(os.environ, PYTHON=sys.executable, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([str(ROOT / "benchmark.sh"), *args], cwd=tmp_path, env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    marker = tmp_path / "runs/k/Pendulum-v1__sac__1/checkpoint.pt.sum"
+    deadline = time.time() + 120
+    while not marker.exists() and time.time() < deadline:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGTERM)  # the whole sweep, as a terminal's Ctrl-C or a cluster's kill would
+    proc.communicate(timeout=120)
+    assert not (tmp_path / "runs/k/Pendulum-v1__sac__1/summary.json").exists()
+    again = sweep(*args, cwd=tmp_path)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "2 runs, 0 already done, 2 to run" in again.stdout
+    for algo in ("sac", "td3"):
+        assert (tmp_path / f"runs/k/Pendulum-v1__{algo}__1/summary.json").is_file()
+    log = (tmp_path / "runs/k/logs/Pendulum-v1__sac__1.log").read_text()
+    assert "SIGTERM: checkpointing" in log and "resuming from runs/k/Pendulum-v1__sac__1/checkpoint.pt" in log
