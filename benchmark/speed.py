@@ -60,33 +60,38 @@ def main():
     p.add_argument("--cuda", action="store_true")
     p.add_argument("--no-sb3", action="store_true", help="skip SB3 (no install)")
     p.add_argument("--no-variants", action="store_true", help="skip DoSAC's K / width / observation-size table")
+    p.add_argument("--variants-only", action="store_true", help="only DoSAC's K / width / observation-size table")
+    p.add_argument("--variant-envs", nargs="+", default=["Hopper-v4", "Humanoid-v4"], help="observation sizes")
+    p.add_argument("--variant-widths", nargs="+", type=int, default=[256, 512])
+    p.add_argument("--variant-ks", nargs="+", type=int, default=[0, 4, 16], help="DoSAC's --n-pseudo-past values")
     args = p.parse_args()
-    same = ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "3e-4", "--batch-size", "256"]
-    contenders = {"sac": lambda: ours("sac_continuous_action.py", args, same),
-                  "dosac": lambda: ours("dosac_continuous_action.py", args, same)}
-    if not args.no_sb3:
-        python = sb3_python()
-        contenders["sb3_sac"] = lambda: sb3(python, args)
-    results = {name: [] for name in contenders}
-    for _ in range(args.repeats):  # alternate A B C A B C ... so drift hits all alike
-        for name, run in contenders.items():
-            results[name].append(run())
-    med = {name: statistics.median(v) for name, v in results.items()}
-    print(f"{args.env_id}, {args.total_timesteps} steps ({args.learning_starts} random), hidden 256, batch 256, "
-          f"{'cuda' if args.cuda else '1 CPU thread'}, median of {args.repeats}")
-    print("| implementation | learning steps/s (median) | runs | vs SB3 |\n|---|---|---|---|")
-    for name, value in med.items():
-        ratio = f"{value / med['sb3_sac']:.2f}x" if "sb3_sac" in med else ""
-        print(f"| {name} | {value:.1f} | {' '.join(f'{v:.0f}' for v in results[name])} | {ratio} |")
-    print(f"\nDoSAC / SAC cost at width 256: {med['sac'] / med['dosac']:.2f}x")
+    if not args.variants_only:
+        same = ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "3e-4", "--batch-size", "256"]
+        contenders = {"sac": lambda: ours("sac_continuous_action.py", args, same),
+                      "dosac": lambda: ours("dosac_continuous_action.py", args, same)}
+        if not args.no_sb3:
+            python = sb3_python()
+            contenders["sb3_sac"] = lambda: sb3(python, args)
+        results = {name: [] for name in contenders}
+        for _ in range(args.repeats):  # alternate A B C A B C ... so drift hits all alike
+            for name, run in contenders.items():
+                results[name].append(run())
+        med = {name: statistics.median(v) for name, v in results.items()}
+        print(f"{args.env_id}, {args.total_timesteps} steps ({args.learning_starts} random), hidden 256, batch 256, "
+              f"{'cuda' if args.cuda else '1 CPU thread'}, median of {args.repeats}")
+        print("| implementation | learning steps/s (median) | runs | vs SB3 |\n|---|---|---|---|")
+        for name, value in med.items():
+            ratio = f"{value / med['sb3_sac']:.2f}x" if "sb3_sac" in med else ""
+            print(f"| {name} | {value:.1f} | {' '.join(f'{v:.0f}' for v in results[name])} | {ratio} |")
+        print(f"\nDoSAC / SAC cost at width 256: {med['sac'] / med['dosac']:.2f}x")
     if args.no_variants:
         return
     print("\n| DoSAC variant | learning steps/s | cost vs SAC, same width and env |\n|---|---|---|")
-    for env_id in (args.env_id, "Humanoid-v4"):
-        for hidden in (256, 512):
+    for env_id in args.variant_envs:
+        for hidden in args.variant_widths:
             base = ours("sac_continuous_action.py", argparse.Namespace(**{**vars(args), "env_id": env_id}),
                         ["--hidden-dim", str(hidden)])
-            for k in (0, 4, 16):
+            for k in args.variant_ks:
                 v = ours("dosac_continuous_action.py", argparse.Namespace(**{**vars(args), "env_id": env_id}),
                          ["--hidden-dim", str(hidden), "--n-pseudo-past", str(k)])
                 print(f"| {env_id} width {hidden} K={k} | {v:.1f} | {base / v:.2f}x (SAC {base:.1f}) |", flush=True)

@@ -62,17 +62,19 @@ def test_same_seed_same_numbers(script, workdir):
     """Test that the same seed and flags give identical summary numbers on CPU, and another seed does not."""
     flags = [*TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "none", "--eval-confounder-std", "0.5",
              "--eval-frequency", "0"]
-    for name, seed in (("rep_a", 3), ("rep_b", 3), ("rep_c", 4)):
+    runs = (("rep_a", 3), ("rep_b", 3)) + ((("rep_c", 4),) if script == "sac_continuous_action.py" else ())
+    for name, seed in runs:
         run_script(script, *flags, "--seed", seed, "--run-name", f"{name}_{script}", cwd=workdir)
-    a, b, c = (read_summary(workdir, f"{n}_{script}") for n in ("rep_a", "rep_b", "rep_c"))
+    a, b = (read_summary(workdir, f"{n}_{script}") for n in ("rep_a", "rep_b"))
     for key in ("clean", "confounded", "sweep"):
         assert a["eval"][key] == b["eval"][key]
     assert a["train"] == b["train"]
-    assert a["eval"]["clean"]["returns"] != c["eval"]["clean"]["returns"]
+    if script == "sac_continuous_action.py":  # the seed matters (one script suffices: the seeding code is shared)
+        assert a["eval"]["clean"]["returns"] != read_summary(workdir, f"rep_c_{script}")["eval"]["clean"]["returns"]
     assert a["eval"]["confounder"]["kind"] == "iid" and a["eval"]["confounder"]["std"] == 0.5
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("script", ["sac_continuous_action.py", "dosac_continuous_action.py", "ppo_continuous_action.py"])
 def test_confounder_family_flags_and_sweeps(script, workdir):
     """Test that ma (shared, averaged) training, a replace evaluation and the horizon and prob sweeps run end to end."""
     name = f"family_{script}"
