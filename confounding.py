@@ -790,7 +790,7 @@ class Checkpointer:
             if problem:
                 print(f"warning: {path} is not usable: {problem}; trying the previous one", file=sys.stderr)
                 continue
-            data = torch.load(path, weights_only=False)
+            data = torch.load(path, weights_only=False, mmap=True)  # mmap: a large buffer is not read in twice
             meta = data["meta"]
             if meta["format"] != CHECKPOINT_FORMAT or meta["script"] != self.script:
                 _fail(f"{path} was written by {meta['script']} (format {meta['format']}), not by {self.script} "

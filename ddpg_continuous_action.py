@@ -196,13 +196,14 @@ class ReplayBuffer:
             self.full = self.full or self.pos == 0
 
     def state_dict(self):
+        """The filled rows as tensors sharing the arrays' memory (torch.save then writes them without a copy)."""
         n = self.size if self.full else self.pos
-        arrays = {k: v[:n].copy() for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        arrays = {k: torch.from_numpy(v[:n]) for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         return {"arrays": arrays, "pos": self.pos, "full": self.full, "rng": self.rng.bit_generator.state}
 
     def load_state_dict(self, state):
         for k, v in state["arrays"].items():
-            getattr(self, k)[: len(v)] = v
+            getattr(self, k)[: len(v)] = v.numpy()
         self.pos, self.full, self.rng.bit_generator.state = state["pos"], state["full"], state["rng"]
 
     def sample(self, batch_size):
