@@ -262,7 +262,7 @@ def dormant_ratio(module, threshold=0.05):
             score = score.sqrt()
             dormant += int((score < threshold * score.mean()).sum())
             total += score.numel()
-    return dormant / max(total, 1)
+    return dormant / total if total else float("nan")  # nan before the first actor update
 
 
 @torch.no_grad()
@@ -503,7 +503,6 @@ if __name__ == "__main__":
                 actor_optimizer.zero_grad()
                 actor_loss.backward()
                 actor_optimizer.step()
-                dormant = dormant_ratio(actor, args.dormant_threshold)  # from the gradients of this update
 
                 if args.autotune:
                     with torch.no_grad():
@@ -523,6 +522,8 @@ if __name__ == "__main__":
                     target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
 
             # ACE: dormancy-guided soft reset of policy, critics and target critics; optimizer state cleared
+            if n_updates % args.reset_interval == 0 or iteration % 100 == 0:
+                dormant = dormant_ratio(actor, args.dormant_threshold)  # the actor's gradients of its last update
             if n_updates % args.reset_interval == 0:
                 factor = float(np.clip(1.0 - dormant, 0.2, 0.9)) if np.isfinite(dormant) else 0.9
                 soft_reset((actor, qf1, qf2, qf1_target, qf2_target), (actor_optimizer, q_optimizer), factor,

@@ -751,7 +751,7 @@ class Checkpointer:
             f.flush()
             os.fsync(f.fileno())
         summary = {"size": os.path.getsize(tmp), "crc32": _crc32(tmp), "global_step": global_step}
-        if os.path.exists(self.path) and self._valid(self.path) is None:
+        if os.path.exists(f"{self.path}.sum"):  # complete (its .sum is written last): keep it as the previous one
             os.replace(self.path, self.path.replace(".pt", ".prev.pt"))
             os.replace(f"{self.path}.sum", self.path.replace(".pt", ".prev.pt") + ".sum")
         os.replace(tmp, self.path)
