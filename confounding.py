@@ -399,8 +399,13 @@ def check_args(args, choices: dict | None = None, minimum: dict | None = None,
                 raise UsageError(f"--{name.replace('_', '-')} must be >= {least}, got {getattr(args, name)}")
         _check_args(args)
     except (UsageError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        _fail(str(e))
+
+
+def _fail(message):
+    """One line on stderr and exit status 2: how every script reports bad input."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def _check_args(args) -> None:
@@ -843,8 +848,3 @@ class Checkpointer:
     def report(self) -> dict:
         return {"count": self.count, "seconds": self.seconds, "bytes": self.bytes,
                 "envs_restored": self.envs_restored}
-
-
-def _fail(message):
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
