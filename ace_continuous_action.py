@@ -112,6 +112,10 @@ class Args:
     dosac_arch: bool = False
     """the DoSAC paper's architecture instead of ACE's: 2 x 512, lr 1e-3, batch 256 (overrides those flags)"""
 
+    critic_action: str = "nominal"
+    """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
+    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
+
     # Confounder (confounding.py): the environment receives a + u
     confounder: str = "iid"
     """confounder kind during training: none, iid (the paper), ar1, episodic, ma, replace"""
@@ -415,6 +419,11 @@ if __name__ == "__main__":
     def policy(x):  # the deterministic action tanh(mean), used by every evaluation
         return actor.get_action(torch.as_tensor(x, dtype=torch.float32, device=device), weights)[2].cpu().numpy()
 
+    @torch.no_grad()
+    def critic(x, a):  # min of the twin critics: the LQ report's argmax_a Q(s, a)
+        x, a = (torch.as_tensor(v, dtype=torch.float32, device=device) for v in (x, a))
+        return torch.min(qf1(x, a), qf2(x, a)).view(-1).cpu().numpy()
+
     objects = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target,
                "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "rb": rb, "weights": weights}
     if args.autotune:
@@ -456,7 +465,9 @@ if __name__ == "__main__":
 
         # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation (done = terminations)
         real_next_obs = final_observations(next_obs, infos)
-        rb.add(obs, real_next_obs, actions, rewards, terminations)
+        # the critics learn from the nominal action, or from the executed a + u with --critic-action executed
+        critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
+        rb.add(obs, real_next_obs, critic_actions, rewards, terminations)
 
         # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
         obs = next_obs
@@ -545,7 +556,8 @@ if __name__ == "__main__":
                     writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
-            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history)
+            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
+                                            critic, envs)
         progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
         if ckpt.due(global_step + args.num_envs):  # at the end of a step: what it captures resumes exactly
             ckpt.save(ckpt.capture(objects, envs, iteration=iteration + 1, global_step=global_step + args.num_envs,
@@ -581,7 +593,7 @@ if __name__ == "__main__":
     try:
         fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
         if args.env_id == confounding.LQ_ID:
-            fields["lq"] = confounding.lq_report(policy, args, envs)
+            fields["lq"] = confounding.lq_report(policy, args, envs, critic)
     finally:
         path = confounding.write_summary(run_dir, args, **fields)
         ckpt.remove()  # complete: the summary holds the results

@@ -54,7 +54,9 @@ __all__ = [
     "lq_slope",
     "lq_k_obs",
     "lq_lambda",
+    "lq_gains",
     "lq_report",
+    "executed_actions",
     "write_summary",
     "Progress",
     "Checkpointer",
@@ -409,13 +411,11 @@ def _fail(message):
 
 
 def _check_args(args) -> None:
-    try:
-        gym.spec(args.env_id)
-    except gym.error.Error as e:
-        raise UsageError(f"--env-id {args.env_id!r} is not a registered gymnasium environment ({e})") from None
     for name in ("total_timesteps", "num_envs", "eval_episodes"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if getattr(args, "critic_action", "nominal") not in ("nominal", "executed"):
+        raise UsageError(f"--critic-action must be one of nominal, executed, got {args.critic_action!r}")
     if args.eval_frequency < 0:
         raise UsageError(f"--eval-frequency must be >= 0 (0 turns periodic evaluation off), got {args.eval_frequency}")
     if hasattr(args, "learning_starts") and args.learning_starts >= args.total_timesteps:
@@ -429,10 +429,11 @@ def _check_args(args) -> None:
         raise UsageError(f"--eval-confounder-probs must lie in [0, 1], got {list(args.eval_confounder_probs)}")
     if args.env_id == LQ_ID and (args.eval_confounder_horizons or args.eval_confounder_probs):
         raise UsageError(f"{LQ_ID} carries its own AR(1) confounder: sweep it with --eval-confounder-stds only")
-    try:
+    try:  # gym.make, not gym.spec: it imports the module of an id written "my_package:MyEnv-v0"
         env = gym.make(args.env_id)
-    except gym.error.Error as e:
-        raise UsageError(f"--env-id {args.env_id}: {e}") from None
+    except (gym.error.Error, ImportError) as e:
+        raise UsageError(f"--env-id {args.env_id!r} is not a gymnasium environment that gym.make can build "
+                         f"({type(e).__name__}: {e})") from None
     space = env.action_space
     env.close()
     if not isinstance(space, gym.spaces.Box):
@@ -451,6 +452,29 @@ def _check_args(args) -> None:
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """A deterministic policy: a batch of observations (1, obs_dim) -> a batch of actions (1, act_dim)."""
+Critic = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A learned action value: observations (N, obs_dim) and actions (N, act_dim) -> values (N,) (the min of twin
+critics where a script has two)."""
+
+
+def executed_actions(actions: np.ndarray, infos: dict) -> np.ndarray:
+    """The actions the vector env really executed in this step: ``info["executed_action"]`` (``ConfoundedAction``,
+    ``ConfoundedLQ-v0``) where an env reports one, read from ``infos["final_info"]`` for an env that ended and was
+    reset in this step (SAME_STEP autoreset), and the nominal action elsewhere (no confounder: they are equal).
+
+    Example:
+        >>> infos = {"executed_action": np.array([[0.5], [0.0]]), "_executed_action": np.array([True, False]),
+        ...          "final_info": {"executed_action": np.array([[0.0], [-0.25]]),
+        ...                         "_executed_action": np.array([False, True])}}
+        >>> executed_actions(np.array([[0.1], [0.2]]), infos).tolist()
+        [[0.5], [-0.25]]
+    """
+    out = np.array(actions, dtype=np.float32, copy=True)
+    for source in (infos, infos.get("final_info", {})):
+        if "executed_action" in source:
+            mask = np.asarray(source["_executed_action"], dtype=bool)
+            out[mask] = source["executed_action"][mask]
+    return out
 
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's, the same for every method
 
@@ -459,15 +483,18 @@ def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int,
     """Runs ``episodes`` episodes of ``policy`` on ``env_id`` under ``confounder`` and returns their raw returns.
 
     Episode i is reset with seed ``seed + EVAL_SEED_OFFSET + i`` (the confounder too), so clean and confounded
-    evaluations of one run start from the same states. The policy sees raw observations (a PPO policy normalises
+    evaluations of one run start from the same states. The policy's action is clipped to the env's action box
+    before the confounder is added. The policy sees raw observations (a PPO policy normalises
     them with its frozen training statistics) and the returns are the environment's own rewards.
     """
     env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder))
+    low, high = env.action_space.low, env.action_space.high
     returns, lengths = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
         while True:
-            obs, _, terminated, truncated, info = env.step(policy(obs[None])[0])
+            # clipped here for every policy: MuJoCo clamps the control but charges its control cost on what it got
+            obs, _, terminated, truncated, info = env.step(np.clip(policy(obs[None])[0], low, high))
             if terminated or truncated:
                 returns.append(float(info["episode"]["r"]))
                 lengths.append(int(info["episode"]["l"]))
@@ -476,14 +503,23 @@ def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int,
     return {"mean": float(np.mean(returns)), "std": float(np.std(returns)), "returns": returns, "lengths": lengths}
 
 
-def periodic_evaluation(policy: Policy, args, writer, global_step: int, history: list) -> None:
+def periodic_evaluation(policy: Policy, args, writer, global_step: int, history: list,
+                        critic: Critic | None = None, envs=None) -> None:
     """Evaluates clean and confounded, logs ``eval/episodic_return_clean`` and ``eval/episodic_return_confounded``
-    (the paper's Fig. 3, middle and bottom rows) and appends both means to ``history``."""
+    (the paper's Fig. 3, middle and bottom rows) and appends both means to ``history``. On ConfoundedLQ-v0 it also
+    logs the actor's and the critic's gains and lambda (``lq/k_hat``, ``lq/k_critic``, ``lq/lambda``: see
+    ``lq_gains``), so that their convergence shows in TensorBoard and in the summary's ``periodic`` list."""
     point = {"step": int(global_step)}
     for name, confounder in (("clean", Confounder("none")), ("confounded", confounder_from_args(args, True))):
         result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
         writer.add_scalar(f"eval/episodic_return_{name}", result["mean"], global_step)
         point[name] = result["mean"]
+    if args.env_id == LQ_ID and envs is not None:
+        gains = lq_gains(policy, critic, envs)
+        for key in ("k_hat", "k_critic", "lambda", "lambda_critic"):
+            if gains.get(key) is not None and math.isfinite(gains[key]):
+                writer.add_scalar(f"lq/{key}", gains[key], global_step)
+        point |= gains
     history.append(point)
 
 
@@ -515,21 +551,43 @@ def final_evaluation(policy: Policy, args) -> dict:
     return out
 
 
-def lq_report(policy: Policy, args, envs) -> dict:
-    """For a run on ConfoundedLQ-v0: the learned gain k_hat (slope of the deterministic action over a state grid),
-    k_do, k_obs = 1/beta + c with c measured on the training data, lambda, and the evaluation returns clean, at
-    rho and at -rho next to their closed-form values for gain k_hat. c pools the training envs' last
-    ``moment_window`` steps each (``ConfoundedLQEnv``)."""
+LQ_STATE_GRID = np.linspace(-1.0, 1.0, 21, dtype=np.float32)  # states s at which the gains are read off
+LQ_ACTION_GRID = 1201  # actions per state at which the critic's argmax is searched (a step of 0.005 in +-3)
+
+
+def lq_gains(policy: Policy, critic: Critic | None, envs) -> dict:
+    """The gains of a run on ConfoundedLQ-v0 (1-D): ``k_hat``, minus the slope of the deterministic action over the
+    states ``LQ_STATE_GRID``; ``k_critic``, minus the slope of argmax_a Q(s, a) over the same states (the greedy
+    policy of the critic, searched on ``LQ_ACTION_GRID`` actions of the box; None without a critic);
+    ``k_do = 1 / beta``; ``k_obs = 1 / beta + c``, c the slope of u_t on s_t in the training envs' recent data
+    (their last ``moment_window`` steps, pooled); and lambda for each gain (``lq_lambda``).
+
+    k_critic beside k_hat says where a bias sits: a critic with k_critic near k_obs carries the confounding, and an
+    actor that maximises it inherits it, whatever else it conditions on (method notes, section 8)."""
     lq = envs.envs[0].unwrapped
-    beta, sigma, rho = lq.beta, lq.sigma, lq.rho
-    grid = np.linspace(-1.0, 1.0, 21, dtype=np.float32)[:, None]
-    actions = np.concatenate([policy(g[None]) for g in grid])[:, 0]
-    k_hat = -float(np.polyfit(grid[:, 0], actions, 1)[0])
+    grid = LQ_STATE_GRID[:, None]
+    k_hat = -float(np.polyfit(grid[:, 0], policy(grid)[:, 0], 1)[0])
     moments = np.sum([e.unwrapped.moments for e in envs.envs], axis=0)
     c = float(moments[0] / moments[1]) if moments[1] > 0 else float("nan")
-    k_do, k_obs = 1.0 / beta, 1.0 / beta + c
+    k_do, k_obs = 1.0 / lq.beta, 1.0 / lq.beta + c
     out = {"k_hat": k_hat, "k_do": k_do, "k_obs": k_obs, "data_slope": c, "lambda": lq_lambda(k_hat, k_do, k_obs),
-           "beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
+           "k_critic": None, "lambda_critic": None}
+    if critic is not None:
+        actions = np.linspace(lq.action_space.low[0], lq.action_space.high[0], LQ_ACTION_GRID, dtype=np.float32)
+        obs = np.repeat(grid, len(actions), 0)  # (states x actions, 1), state-major
+        values = np.asarray(critic(obs, np.tile(actions, len(grid))[:, None])).reshape(len(grid), len(actions))
+        k_critic = -float(np.polyfit(grid[:, 0], actions[values.argmax(1)], 1)[0])
+        out |= {"k_critic": k_critic, "lambda_critic": lq_lambda(k_critic, k_do, k_obs)}
+    return out
+
+
+def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
+    """For a run on ConfoundedLQ-v0: the gains and lambdas of ``lq_gains`` (actor and critic), and the evaluation
+    returns clean, at rho and at -rho next to their closed-form values for gain k_hat."""
+    lq = envs.envs[0].unwrapped
+    beta, sigma, rho = lq.beta, lq.sigma, lq.rho
+    out = lq_gains(policy, critic, envs) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
+    k_hat = out["k_hat"]
     cases = {"clean": Confounder("none"), "rho": Confounder("ar1", std=sigma, rho=rho),
              "minus_rho": Confounder("ar1", std=sigma, rho=-rho)}
     for name, confounder in cases.items():

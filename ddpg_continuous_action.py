@@ -82,6 +82,10 @@ class Args:
     policy_frequency: int = 2
     """the frequency of training policy (delayed)"""
 
+    critic_action: str = "nominal"
+    """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
+    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
+
     # Confounder (confounding.py): the environment receives a + u
     confounder: str = "iid"
     """confounder kind during training: none, iid (the paper), ar1, episodic, ma, replace"""
@@ -282,6 +286,11 @@ if __name__ == "__main__":
     def policy(x):  # the deterministic actor, without exploration noise, used by every evaluation
         return actor(torch.as_tensor(x, dtype=torch.float32, device=device)).cpu().numpy()
 
+    @torch.no_grad()
+    def critic(x, a):  # the critic: the LQ report's argmax_a Q(s, a)
+        x, a = (torch.as_tensor(v, dtype=torch.float32, device=device) for v in (x, a))
+        return qf1(x, a).view(-1).cpu().numpy()
+
     objects = {"actor": actor, "target_actor": target_actor, "qf1": qf1, "qf1_target": qf1_target,
                "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "rb": rb}
     start_time = time.time()
@@ -296,8 +305,6 @@ if __name__ == "__main__":
         loop = ckpt.restore(objects, envs, resume_state)
         start_iteration, elapsed_before, obs = loop["iteration"], loop["elapsed"], loop["obs"]
         train_returns, eval_history = loop["train_returns"], loop["eval_history"]
-        if args.autotune:
-            alpha = log_alpha.exp().detach()
     for iteration in range(start_iteration, args.total_timesteps // args.num_envs):
         global_step = iteration * args.num_envs
         # ALGO LOGIC: put action logic here
@@ -306,7 +313,7 @@ if __name__ == "__main__":
         else:
             with torch.no_grad():
                 actions = actor(torch.Tensor(obs).to(device))
-                actions += torch.normal(0, actor.action_scale * args.exploration_noise)
+                actions += torch.randn_like(actions) * actor.action_scale * args.exploration_noise  # a draw per env
                 actions = actions.cpu().numpy().clip(low, high)
 
         # TRY NOT TO MODIFY: execute the game and log data.
@@ -322,7 +329,9 @@ if __name__ == "__main__":
 
         # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation (done = terminations)
         real_next_obs = final_observations(next_obs, infos)
-        rb.add(obs, real_next_obs, actions, rewards, terminations)
+        # the critics learn from the nominal action, or from the executed a + u with --critic-action executed
+        critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
+        rb.add(obs, real_next_obs, critic_actions, rewards, terminations)
 
         # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
         obs = next_obs
@@ -363,7 +372,8 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
-            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history)
+            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
+                                            critic, envs)
         progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
         if ckpt.due(global_step + args.num_envs):  # at the end of a step: what it captures resumes exactly
             ckpt.save(ckpt.capture(objects, envs, iteration=iteration + 1, global_step=global_step + args.num_envs,
@@ -397,7 +407,7 @@ if __name__ == "__main__":
     try:
         fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
         if args.env_id == confounding.LQ_ID:
-            fields["lq"] = confounding.lq_report(policy, args, envs)
+            fields["lq"] = confounding.lq_report(policy, args, envs, critic)
     finally:
         path = confounding.write_summary(run_dir, args, **fields)
         ckpt.remove()  # complete: the summary holds the results

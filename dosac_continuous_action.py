@@ -105,6 +105,13 @@ class Args:
     """a_{t-1} stored in z: the agent's nominal action, or the executed a + u (the wrapper's info)"""
     recon_lr: float = 1e-3
     """the learning rate of the Backdoor Reconstructor's own optimizer (paper Table 3's learning rate)"""
+    eval_z_samples: int = 16
+    """M: with z source recon_shuffled or buffer, the deterministic action averages tanh(mean) over M fixed draws of
+    z from that source (recon_self uses z = E_phi[z | s], the paper's)"""
+
+    critic_action: str = "nominal"
+    """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
+    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
 
     # Confounder (confounding.py): the environment receives a + u
     confounder: str = "iid"
@@ -207,9 +214,9 @@ class Reconstructor(nn.Module):
         log_std = torch.tanh(self.fc_logstd(x))
         return self.fc_mean(x), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
 
-    def sample(self, x):
+    def sample(self, x, generator=None):
         mean, log_std = self(x)
-        return mean + log_std.exp() * torch.randn_like(mean)
+        return mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=mean.device)
 
     def nll(self, x, z, mask):
         """Mean Gaussian NLL of the real past z over the rows with a past (mask 1); episode starts are left out."""
@@ -313,31 +320,32 @@ class ReplayBuffer:
                                                                   self.dones, self.rewards, self.prev_obs,
                                                                   self.prev_actions, self.has_prev)]
 
-    def sample_obs(self, n):
+    def sample_obs(self, n, rng=None):
         """States of n random rows: draws of the state marginal p(s~) (z source recon_shuffled)."""
-        idx = self.rng.integers(0, self.size if self.full else self.pos, size=n)
+        idx = (rng or self.rng).integers(0, self.size if self.full else self.pos, size=n)
         return torch.from_numpy(self.obs[idx]).to(self.device)
 
-    def sample_past(self, n):
+    def sample_past(self, n, rng=None):
         """The real past z = (s_{t-1}, a_{t-1}) of n random rows that have one: the empirical marginal p(z)."""
-        high = self.size if self.full else self.pos
+        rng, high = rng or self.rng, self.size if self.full else self.pos
         if not self.has_prev[:high].any():
             raise RuntimeError("the replay buffer holds no transition with a past yet")
-        idx = self.rng.integers(0, high, size=n)
+        idx = rng.integers(0, high, size=n)
         while (redraw := self.has_prev[idx, 0] == 0).any():  # rejection: episode starts are a small fraction
-            idx[redraw] = self.rng.integers(0, high, size=int(redraw.sum()))
+            idx[redraw] = rng.integers(0, high, size=int(redraw.sum()))
         return torch.from_numpy(np.concatenate([self.prev_obs[idx], self.prev_actions[idx]], 1)).to(self.device)
 
 
-def sample_z(z_source, reconstructor, rb, obs, n):
-    """Alg. 1, first line: n pseudo-pasts per state, (n, B, z_dim), detached (phi learns from its NLL only)."""
+def sample_z(z_source, reconstructor, rb, obs, n, rng=None, generator=None):
+    """Alg. 1, first line: n pseudo-pasts per state, (n, B, z_dim), detached (phi learns from its NLL only); rng and
+    generator (numpy, torch) replace the buffer's and torch's global ones where given."""
     batch = obs.shape[0]
     if z_source == "buffer":
-        return rb.sample_past(n * batch).view(n, batch, -1)
+        return rb.sample_past(n * batch, rng).view(n, batch, -1)
     # recon_self: z ~ p_phi(. | s), the paper's; recon_shuffled: z ~ p_phi(. | s~), s~ ~ p(s), i.e. z ~ p(z)
-    s = obs.expand(n, *obs.shape) if z_source == "recon_self" else rb.sample_obs(n * batch).view(n, batch, -1)
+    s = obs.expand(n, *obs.shape) if z_source == "recon_self" else rb.sample_obs(n * batch, rng).view(n, batch, -1)
     with torch.no_grad():
-        return reconstructor.sample(s)
+        return reconstructor.sample(s, generator)
 
 
 def next_past(obs, next_obs, backdoor_actions, terminations, truncations):
@@ -388,7 +396,7 @@ def final_observations(next_obs, infos):
 if __name__ == "__main__":
     args = tyro.cli(Args)
     confounding.check_args(args, choices={"z_source": ("recon_self", "recon_shuffled", "buffer"),
-                                          "backdoor_action": ("nominal", "executed")}, minimum={"n_pseudo_past": 0})
+                                          "backdoor_action": ("nominal", "executed")}, minimum={"n_pseudo_past": 0, "eval_z_samples": 1})
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
@@ -455,9 +463,24 @@ if __name__ == "__main__":
     K = args.n_pseudo_past
 
     @torch.no_grad()
-    def policy(x):  # the deterministic action tanh(mean) with z at the reconstructor's mean, used by every evaluation
+    def policy(x):
+        """The deterministic action of every evaluation: tanh(mean) with z at the reconstructor's mean E_phi[z | s]
+        (recon_self, the paper's); in the marginal z sources, where training drew z independently of s, tanh(mean)
+        averaged over --eval-z-samples draws of z from that source's own marginal, the same draws at every call (a
+        seeded generator of the evaluation's own: training's random streams are untouched)."""
         x = torch.as_tensor(x, dtype=torch.float32, device=device)
-        return actor.get_action(x, reconstructor(x)[0])[2].cpu().numpy()
+        if args.z_source == "recon_self":
+            return actor.get_action(x, reconstructor(x)[0])[2].cpu().numpy()
+        m = args.eval_z_samples
+        z = sample_z(args.z_source, reconstructor, rb, x[:1], m, np.random.default_rng(args.seed + 1),
+                     torch.Generator(device).manual_seed(args.seed + 1))  # (M, 1, z_dim)
+        xs, zs = x.repeat(m, 1), z.expand(m, len(x), z.shape[-1]).reshape(m * len(x), -1)  # (M * B, .), z_m for every row
+        return actor.get_action(xs, zs)[2].view(m, len(x), -1).mean(0).cpu().numpy()
+
+    @torch.no_grad()
+    def critic(x, a):  # min of the twin critics: the LQ report's argmax_a Q(s, a)
+        x, a = (torch.as_tensor(v, dtype=torch.float32, device=device) for v in (x, a))
+        return torch.min(qf1(x, a), qf2(x, a)).view(-1).cpu().numpy()
 
     objects = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target,
                "reconstructor": reconstructor, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer,
@@ -506,10 +529,10 @@ if __name__ == "__main__":
 
         # TRY NOT TO MODIFY: a truncated episode bootstraps from its true last observation (done = terminations)
         real_next_obs = final_observations(next_obs, infos)
-        rb.add(obs, real_next_obs, actions, rewards, terminations, prev_obs, prev_actions, has_prev)
-        backdoor_actions = actions
-        if args.backdoor_action == "executed" and "executed_action" in infos:
-            backdoor_actions = np.where(infos["_executed_action"][:, None], infos["executed_action"], actions)
+        # the critics learn from the nominal action, or from the executed a + u with --critic-action executed
+        critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
+        rb.add(obs, real_next_obs, critic_actions, rewards, terminations, prev_obs, prev_actions, has_prev)
+        backdoor_actions = confounding.executed_actions(actions, infos) if args.backdoor_action == "executed" else actions
         prev_obs, prev_actions, has_prev = next_past(obs, next_obs, (backdoor_actions - action_bias) / action_scale,
                                                      terminations, truncations)
 
@@ -585,7 +608,8 @@ if __name__ == "__main__":
                     writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
-            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history)
+            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
+                                            critic, envs)
         progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
         if ckpt.due(global_step + args.num_envs):  # at the end of a step: what it captures resumes exactly
             ckpt.save(ckpt.capture(objects, envs, iteration=iteration + 1, global_step=global_step + args.num_envs,
@@ -620,7 +644,7 @@ if __name__ == "__main__":
     try:
         fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
         if args.env_id == confounding.LQ_ID:
-            fields["lq"] = confounding.lq_report(policy, args, envs)
+            fields["lq"] = confounding.lq_report(policy, args, envs, critic)
     finally:
         path = confounding.write_summary(run_dir, args, **fields)
         ckpt.remove()  # complete: the summary holds the results

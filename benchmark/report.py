@@ -42,19 +42,44 @@ def mean_se(values):
     return float(values.mean()), float(se)
 
 
-def iqm(values):
-    """Interquartile mean as rliable computes it: scipy's trim_mean(x, 0.25), int(0.25 n) cut from each end."""
-    values = np.sort(np.asarray(values, dtype=float))
-    cut = int(0.25 * len(values))
-    return float(values[cut:len(values) - cut].mean())
+REPS = 2000  # bootstrap resamples; a fixed seed makes the report reproducible
 
 
-def iqm_ci(values, reps=2000, seed=0):
-    """IQM and a 95% percentile bootstrap interval over seeds (one task: the stratified bootstrap is this one)."""
-    values = np.asarray(values, dtype=float)
-    rng = np.random.default_rng(seed)
-    boot = [iqm(rng.choice(values, size=len(values), replace=True)) for _ in range(reps)]
-    return iqm(values), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+def _interval(values, aggregate, reps=REPS, seed=0):
+    """An aggregate of the seeds' scores and its 95% percentile stratified-bootstrap interval, by rliable (Agarwal et
+    al. 2021; one task: the stratified bootstrap resamples the seeds)."""
+    from rliable import library as rly
+
+    scores = {"x": np.asarray(values, dtype=float).reshape(-1, 1)}  # (runs, tasks)
+    point, ci = rly.get_interval_estimates(scores, lambda x: np.array([aggregate(x)]), reps=reps,
+                                           random_state=np.random.RandomState(seed))
+    return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
+
+
+def iqm_ci(values, reps=REPS, seed=0):
+    """Interquartile mean over seeds (rliable's aggregate_iqm) with its 95% stratified-bootstrap interval."""
+    from rliable import metrics
+
+    return _interval(values, metrics.aggregate_iqm, reps, seed)
+
+
+def mean_ci(values, reps=REPS, seed=0):
+    """Mean over seeds with its 95% bootstrap interval (rliable), for quantities such as lambda that may be negative."""
+    from rliable import metrics
+
+    return _interval(values, metrics.aggregate_mean, reps, seed)
+
+
+def improvement(x, y, reps=REPS, seed=0):
+    """rliable's probability of improvement P(X > Y) of method X over Y on one task (Mann-Whitney U statistic over
+    their seeds) and its 95% bootstrap interval."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    pair = {"x,y": (np.asarray(x, dtype=float).reshape(-1, 1), np.asarray(y, dtype=float).reshape(-1, 1))}
+    point, ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=reps,
+                                           random_state=np.random.RandomState(seed))
+    return float(point["x,y"]), float(ci["x,y"][0]), float(ci["x,y"][1])
 
 
 def cells(runs):

@@ -23,7 +23,42 @@ EXPERIMENTS = {
     "paper-confounded": "trained with iid confounders, evaluated clean and confounded (paper Tables 1-2)",
     "paper-clean": "trained clean, evaluated clean and with iid confounders (paper appendix tables)",
     "paper-sensitivity": "trained confounded, evaluated over the noise scales of the paper's Fig. 4",
+    "confounded-lq": "ConfoundedLQ-v0 (sigma 0.5): every method and z source at rho 0.8, controls at rho 0, and "
+                     "gamma 0.9; its own cells (--algos and --env-ids do not apply; --cells picks some)",
 }
+LQ_ID = "ConfoundedLQ-v0"
+LQ_BUDGET = 12_000
+LQ_FLAGS = ["--confounder", "ar1", "--confounder-std", "0.5", "--hidden-dim", "64", "--policy-lr", "1e-3",
+            "--q-lr", "1e-3", "--learning-starts", "1000", "--eval-frequency", "2000", "--eval-episodes", "10"]
+
+
+def lq_cells():
+    """The confounded-lq experiment's cells: {label: (algo, flags)}; the label is the run's --exp-name, so that the
+    report keeps each one apart. On ConfoundedLQ-v0, iid is rho = 0 (the same process), so rho 0 is the control."""
+    methods = {
+        "sac": ("sac", []),
+        "dosac": ("dosac", []),  # paper mode: recon_self, K = 0
+        "dosac_shuffled": ("dosac", ["--z-source", "recon_shuffled"]),
+        "dosac_buffer": ("dosac", ["--z-source", "buffer"]),
+        "dosac_buffer_k4": ("dosac", ["--z-source", "buffer", "--n-pseudo-past", "4"]),
+        "dosac_buffer_bdexec": ("dosac", ["--z-source", "buffer", "--backdoor-action", "executed"]),
+        "sac_qexec": ("sac", ["--critic-action", "executed"]),
+        "dosac_qexec": ("dosac", ["--critic-action", "executed"]),
+    }
+    settings = {  # label: (rho, gamma, methods)
+        "rho0.8_g0": ("0.8", "0", list(methods)),
+        "rho0_g0": ("0.0", "0", ["sac", "dosac", "sac_qexec"]),
+        "rho0.8_g0.9": ("0.8", "0.9", ["sac", "dosac", "dosac_buffer_bdexec", "sac_qexec"]),
+    }
+    cells = {}
+    for setting, (rho, gamma, names) in settings.items():
+        for m in names:
+            algo, flags = methods[m]
+            cells[f"{setting}_{m}"] = (algo, [*LQ_FLAGS, "--confounder-rho", rho, "--gamma", gamma, *flags])
+    return cells
+
+
+CELLS = {"confounded-lq": lq_cells}
 
 
 def paper_std(env_id):
@@ -55,8 +90,20 @@ def experiment_flags(experiment, env_id, total_timesteps):
 
 
 def plan(args):
-    """The runs of the sweep: (run_name, log path, command) for each algorithm x env x seed."""
+    """The runs of the sweep: (run_name, log path, command) for each algorithm x env x seed, or for each cell x
+    seed of an experiment with cells of its own."""
     runs = []
+    if args.experiment in CELLS:
+        for label, (algo, flags) in CELLS[args.experiment]().items():
+            if args.cells and label not in args.cells:
+                continue
+            for seed in args.seeds:
+                run_name = f"{args.name}/{LQ_ID}__{label}__{seed}"
+                cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", LQ_ID, "--seed", str(seed), "--exp-name",
+                       label, "--run-name", run_name, "--total-timesteps", str(args.total_timesteps or LQ_BUDGET),
+                       *flags, *args.extra]
+                runs.append((run_name, Path("runs") / args.name / "logs" / f"{LQ_ID}__{label}__{seed}.log", cmd))
+        return runs
     for env_id in args.env_ids:
         for algo in args.algos:
             for seed in args.seeds:
@@ -167,6 +214,8 @@ def parse(argv):
     p.add_argument("--env-ids", nargs="*", default=None, help="gymnasium ids (default: the paper's four tasks)")
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5], help="default: the paper's 5 seeds")
     p.add_argument("--experiment", choices=list(EXPERIMENTS), default="custom")
+    p.add_argument("--cells", nargs="+", default=None, help="with an experiment that has cells (confounded-lq): "
+                   "run these only")
     p.add_argument("--name", default=None, help="the sweep's folder under runs/ (default: the experiment's name)")
     p.add_argument("--total-timesteps", type=int, default=None, help="budget of every run (default: the paper's)")
     p.add_argument("--workers", type=int, default=1, help="runs at a time, each with one torch thread")
@@ -184,6 +233,11 @@ def parse(argv):
     args.extra = extra
     args.env_ids = PAPER_ENVS if args.env_ids is None else args.env_ids
     args.name = args.name or args.experiment
+    if args.cells and args.experiment not in CELLS:
+        fail(f"--cells applies to {', '.join(CELLS)} only")
+    unknown_cells = set(args.cells or ()) - set(CELLS[args.experiment]()) if args.experiment in CELLS else set()
+    if unknown_cells:
+        fail(f"unknown cell {', '.join(sorted(unknown_cells))}: choose among {', '.join(CELLS[args.experiment]())}")
     unknown = [a for a in args.algos if a not in ALGOS]
     if unknown:
         fail(f"unknown algorithm {', '.join(unknown)}: choose among {', '.join(ALGOS)}")

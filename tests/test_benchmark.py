@@ -97,7 +97,7 @@ def test_failed_run_leaves_others_and_exits_nonzero(tmp_path):
     assert proc.returncode == 1
     assert "FAILED (exit 2) mixed/NoSuchEnv-v0__sac__1" in proc.stdout and "ok mixed/Pendulum-v1__sac__1" in proc.stdout
     assert "1 failed" in proc.stderr and "mixed/NoSuchEnv-v0__sac__1" in proc.stderr
-    assert "is not a registered gymnasium environment" in (tmp_path / "runs/mixed/logs/NoSuchEnv-v0__sac__1.log").read_text()
+    assert "is not a gymnasium environment that gym.make can build" in (tmp_path / "runs/mixed/logs/NoSuchEnv-v0__sac__1.log").read_text()
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -92,7 +92,7 @@ def test_confounder_family_flags_and_sweeps(script, workdir):
 
 
 BAD_INPUT = [
-    (["--env-id", "NoSuchEnv-v9"], "is not a registered gymnasium environment"),
+    (["--env-id", "NoSuchEnv-v9"], "is not a gymnasium environment that gym.make can build"),
     (["--env-id", "CartPole-v1"], "Discrete action space"),
     (["--confounder-std", "-1"], "std must be a finite number >= 0"),
     (["--confounder", "ar1", "--confounder-rho", "1.5"], r"|rho| < 1"),
