@@ -681,6 +681,17 @@ RESUMABLE_FLAGS = {"run_name", "progress", "track", "wandb_project_name", "wandb
                    "eval_confounder_stds", "eval_confounder_horizons", "eval_confounder_probs"}
 
 
+def _alive(pid: int) -> bool:
+    """Whether a process with this id exists (signal 0 checks without sending anything)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
 def _crc32(path, chunk=1 << 24):
     crc = 0
     with open(path, "rb") as f:
@@ -779,8 +790,25 @@ class Checkpointer:
         self.stop_requested, self.seconds, self.bytes, self.count = False, 0.0, 0, 0
         self.envs_restored = None
         self.next_step = args.checkpoint_frequency or None
+        self.remove_orphans()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
+
+    def remove_orphans(self) -> list[str]:
+        """Deletes the temporary files (``checkpoint.pt.tmp<pid>``, ``checkpoint.pt.sum.tmp<pid>``,
+        ``summary.json.tmp<pid>``) of processes that no longer exist: a run killed mid-write leaves them. Returns
+        what it removed."""
+        removed = []
+        if not os.path.isdir(self.run_dir):
+            return removed
+        for name in os.listdir(self.run_dir):
+            stem, sep, pid = name.rpartition(".tmp")
+            if not sep or not pid.isdigit() or stem not in ("checkpoint.pt", "checkpoint.pt.sum", "summary.json"):
+                continue
+            if int(pid) != os.getpid() and not _alive(int(pid)):
+                os.remove(os.path.join(self.run_dir, name))
+                removed.append(name)
+        return removed
 
     def _on_signal(self, signum, frame):
         if self.stop_requested:  # a second signal: stop now
@@ -818,9 +846,9 @@ class Checkpointer:
             os.replace(self.path, self.path.replace(".pt", ".prev.pt"))
             os.replace(f"{self.path}.sum", self.path.replace(".pt", ".prev.pt") + ".sum")
         os.replace(tmp, self.path)
-        with open(f"{self.path}.sum.tmp", "w") as f:
+        with open(f"{self.path}.sum.tmp{os.getpid()}", "w") as f:
             json.dump(summary, f)
-        os.replace(f"{self.path}.sum.tmp", f"{self.path}.sum")
+        os.replace(f"{self.path}.sum.tmp{os.getpid()}", f"{self.path}.sum")
         self.seconds += time.time() - start
         self.bytes, self.count = summary["size"], self.count + 1
 

@@ -348,6 +348,20 @@ def sample_z(z_source, reconstructor, rb, obs, n, rng=None, generator=None):
         return reconstructor.sample(s, generator)
 
 
+
+@torch.no_grad()
+def deterministic_action(actor, reconstructor, rb, x, z_source, m, seed):
+    """The deterministic action of every evaluation: tanh(mean) with z at the reconstructor's mean E_phi[z | s]
+    (recon_self, the paper's); in the marginal z sources, where training drew z independently of s, tanh(mean)
+    averaged over m draws z_1..z_m from that source's own marginal, the same draws for every row and at every call
+    (a generator of its own, seeded by seed: training's random streams are untouched)."""
+    if z_source == "recon_self":
+        return actor.get_action(x, reconstructor(x)[0])[2]
+    z = sample_z(z_source, reconstructor, rb, x[:1], m, np.random.default_rng(seed + 1),
+                 torch.Generator(x.device).manual_seed(seed + 1))  # (M, 1, z_dim)
+    xs, zs = x.repeat(m, 1), z.expand(m, len(x), z.shape[-1]).reshape(m * len(x), -1)  # (M * B, .): z_m for each row
+    return actor.get_action(xs, zs)[2].view(m, len(x), -1).mean(0)
+
 def next_past(obs, next_obs, backdoor_actions, terminations, truncations):
     """The past (s_{t-1}, a_{t-1}, has_prev) of the next step's transitions, per env: this step's (s, a), or at an
     episode start (SAME_STEP autoreset: next_obs is then s_0) the placeholder (s_0, 0) with has_prev = 0."""
@@ -383,6 +397,56 @@ def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z):
     qf2_pi = qf2(b_obs, pi)
     min_qf_pi = torch.min(qf1_pi, qf2_pi)
     return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
+
+
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, z_next):
+    """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
+    data = (obs, actions, next_obs, dones, rewards). Returns the loss terms and Q-values for logging."""
+    out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, z_next)
+    q_optimizer.zero_grad()
+    out[0].backward()
+    q_optimizer.step()
+    return out
+
+
+def update_actor(actor, qf1, qf2, actor_optimizer, alpha, b_obs, eps, z, tune=None):
+    """One actor step (LeanRL's update_pol) with the critics frozen (the loss needs dQ/da only, not the critics'
+    weight gradients); then, with tune = (log_alpha, a_optimizer, target_entropy), one alpha step on this actor
+    step's log pi (SB3's order; CleanRL draws it again after the step). Returns actor_loss, log_pi, alpha_loss and
+    the new alpha."""
+    q_params = [*qf1.parameters(), *qf2.parameters()]
+    for p in q_params:
+        p.requires_grad_(False)
+    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z)
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+    for p in q_params:
+        p.requires_grad_(True)
+    alpha_loss = None
+    if tune is not None:
+        log_alpha, a_optimizer, target_entropy = tune
+        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
+        a_optimizer.zero_grad()
+        alpha_loss.backward()
+        a_optimizer.step()
+        alpha = log_alpha.exp().detach()  # a tensor: no host sync per update
+    return actor_loss, log_pi, alpha_loss, alpha
+
+
+def update_targets(q_target_params, q_params, tau):
+    """Polyak averaging in one fused step: target + tau (param - target) = tau param + (1 - tau) target."""
+    with torch.no_grad():
+        torch._foreach_lerp_(q_target_params, q_params, tau)
+
+
+def update_reconstructor(reconstructor, recon_optimizer, b_obs, b_past, b_has_prev):
+    """One step of the Backdoor Reconstructor on the masked NLL of the real past, with its own optimizer."""
+    reconstructor_nll = reconstructor.nll(b_obs, b_past, b_has_prev.view(-1))
+    recon_optimizer.zero_grad()
+    reconstructor_nll.backward()
+    recon_optimizer.step()
+    return reconstructor_nll
 
 
 def final_observations(next_obs, infos):
@@ -462,20 +526,9 @@ if __name__ == "__main__":
     action_bias, action_scale = (high + low) / 2.0, (high - low) / 2.0  # z holds actions in [-1, 1] units
     K = args.n_pseudo_past
 
-    @torch.no_grad()
-    def policy(x):
-        """The deterministic action of every evaluation: tanh(mean) with z at the reconstructor's mean E_phi[z | s]
-        (recon_self, the paper's); in the marginal z sources, where training drew z independently of s, tanh(mean)
-        averaged over --eval-z-samples draws of z from that source's own marginal, the same draws at every call (a
-        seeded generator of the evaluation's own: training's random streams are untouched)."""
+    def policy(x):  # the deterministic action, used by every evaluation
         x = torch.as_tensor(x, dtype=torch.float32, device=device)
-        if args.z_source == "recon_self":
-            return actor.get_action(x, reconstructor(x)[0])[2].cpu().numpy()
-        m = args.eval_z_samples
-        z = sample_z(args.z_source, reconstructor, rb, x[:1], m, np.random.default_rng(args.seed + 1),
-                     torch.Generator(device).manual_seed(args.seed + 1))  # (M, 1, z_dim)
-        xs, zs = x.repeat(m, 1), z.expand(m, len(x), z.shape[-1]).reshape(m * len(x), -1)  # (M * B, .), z_m for every row
-        return actor.get_action(xs, zs)[2].view(m, len(x), -1).mean(0).cpu().numpy()
+        return deterministic_action(actor, reconstructor, rb, x, args.z_source, args.eval_z_samples, args.seed).cpu().numpy()
 
     @torch.no_grad()
     def critic(x, a):  # min of the twin critics: the LQ report's argmax_a Q(s, a)
@@ -543,53 +596,28 @@ if __name__ == "__main__":
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
             update_start = time.time()
-            b_obs, b_actions, b_next_obs, b_dones, b_rewards, b_prev_obs, b_prev_actions, b_has_prev = rb.sample(args.batch_size)
-            # Backdoor Reconstructor: masked NLL of the real past, its own optimizer
-            reconstructor_nll = reconstructor.nll(b_obs, torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev.view(-1))
-            recon_optimizer.zero_grad()
-            reconstructor_nll.backward()
-            recon_optimizer.step()
-
-            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = critic_loss(
-                actor, qf1, qf2, qf1_target, qf2_target, alpha, args.gamma, b_obs, b_actions, b_next_obs, b_dones,
-                b_rewards, torch.randn(args.batch_size, act_dim, device=device),
+            data = rb.sample(args.batch_size)
+            b_obs, b_next_obs, (b_prev_obs, b_prev_actions, b_has_prev) = data[0], data[2], data[5:]
+            reconstructor_nll = update_reconstructor(reconstructor, recon_optimizer, b_obs,
+                                                     torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev)
+            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
+                actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data[:5],
+                torch.randn(args.batch_size, act_dim, device=device),
                 sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1))
 
-            # optimize the model
-            q_optimizer.zero_grad()
-            qf_loss.backward()
-            q_optimizer.step()
-
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
-                for p in q_params:  # the actor loss needs dQ/da only: no gradients for the critics' weights
-                    p.requires_grad_(False)
                 for _ in range(
                     args.policy_frequency
                 ):  # compensate for the delay by doing 'actor_update_interval' instead of 1
-                    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs,
-                                                       torch.randn(args.batch_size, act_dim, device=device),
-                                                       sample_z(args.z_source, reconstructor, rb, b_obs, K + 1))
+                    actor_loss, log_pi, alpha_loss, alpha = update_actor(
+                        actor, qf1, qf2, actor_optimizer, alpha, b_obs, torch.randn(args.batch_size, act_dim, device=device),
+                        sample_z(args.z_source, reconstructor, rb, b_obs, K + 1),
+                        (log_alpha, a_optimizer, target_entropy) if args.autotune else None)
                     causal_entropy = -log_pi.mean()
-
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    actor_optimizer.step()
-
-                    if args.autotune:
-                        # on the log pi of this actor step, as SB3 (CleanRL draws it again after the step)
-                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
-
-                        a_optimizer.zero_grad()
-                        alpha_loss.backward()
-                        a_optimizer.step()
-                        alpha = log_alpha.exp().detach()
-                for p in q_params:
-                    p.requires_grad_(True)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:
-                with torch.no_grad():  # one fused Polyak step: target + tau (param - target) = tau param + (1 - tau) target
-                    torch._foreach_lerp_(q_target_params, q_params, args.tau)
+                update_targets(q_target_params, q_params, args.tau)
             if compile_seconds is None and args.compile and iteration % args.policy_frequency == 0:
                 compile_seconds = time.time() - update_start  # the first full update compiles both losses
 

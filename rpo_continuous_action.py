@@ -233,6 +233,12 @@ class Agent(nn.Module):
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
 
 
+def running_return(returns, rewards, terminations, gamma):
+    """The discounted return whose running std scales the rewards, as gymnasium's NormalizeReward keeps it:
+    returns * gamma * (1 - terminated) + r. A time-limit truncation does not reset it (the MDP did not end)."""
+    return returns * gamma * (1 - terminations) + rewards
+
+
 def bootstrap_truncated(rewards, terminations, truncations, infos, value_fn, gamma):
     """rewards + gamma V(s_T) for the envs whose episode a time limit cut (truncated, not terminated); their true
     last observation s_T is in infos["final_obs"] under SAME_STEP autoreset (SB3's fix for on-policy time limits)."""
@@ -354,13 +360,12 @@ if __name__ == "__main__":
             next_obs_raw, reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
             done = np.logical_or(terminations, truncations)
             # reward scaled by the std of a running discounted return, clipped to +-10 (CleanRL's wrappers)
-            discounted_return = discounted_return * args.gamma + reward
+            discounted_return = running_return(discounted_return, reward, terminations, args.gamma)
             agent.return_rms.update(discounted_return)
             reward = np.clip(reward / np.sqrt(agent.return_rms.var.item() + 1e-8), -10, 10)
             if args.bootstrap_truncation:
                 reward = bootstrap_truncated(reward, terminations, truncations, infos,
                                              lambda o: agent.get_value(agent.normalize(o)), args.gamma)
-            discounted_return[done] = 0.0
             rewards[step] = torch.tensor(reward).to(device).view(-1)
             agent.obs_rms.update(next_obs_raw)
             next_obs, next_done = agent.normalize(next_obs_raw), torch.Tensor(done).to(device)

@@ -275,6 +275,47 @@ def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps):
     return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
 
 
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps):
+    """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
+    data = (obs, actions, next_obs, dones, rewards). Returns the loss terms and Q-values for logging."""
+    out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps)
+    q_optimizer.zero_grad()
+    out[0].backward()
+    q_optimizer.step()
+    return out
+
+
+def update_actor(actor, qf1, qf2, actor_optimizer, alpha, b_obs, eps, tune=None):
+    """One actor step (LeanRL's update_pol) with the critics frozen (the loss needs dQ/da only, not the critics'
+    weight gradients); then, with tune = (log_alpha, a_optimizer, target_entropy), one alpha step on this actor
+    step's log pi (SB3's order; CleanRL draws it again after the step). Returns actor_loss, log_pi, alpha_loss and
+    the new alpha."""
+    q_params = [*qf1.parameters(), *qf2.parameters()]
+    for p in q_params:
+        p.requires_grad_(False)
+    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps)
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+    for p in q_params:
+        p.requires_grad_(True)
+    alpha_loss = None
+    if tune is not None:
+        log_alpha, a_optimizer, target_entropy = tune
+        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
+        a_optimizer.zero_grad()
+        alpha_loss.backward()
+        a_optimizer.step()
+        alpha = log_alpha.exp().detach()  # a tensor: no host sync per update
+    return actor_loss, log_pi, alpha_loss, alpha
+
+
+def update_targets(q_target_params, q_params, tau):
+    """Polyak averaging in one fused step: target + tau (param - target) = tau param + (1 - tau) target."""
+    with torch.no_grad():
+        torch._foreach_lerp_(q_target_params, q_params, tau)
+
+
 def final_observations(next_obs, infos):
     """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
     real_next_obs = next_obs.copy()
@@ -408,44 +449,23 @@ if __name__ == "__main__":
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
             update_start = time.time()
-            b_obs, b_actions, b_next_obs, b_dones, b_rewards = rb.sample(args.batch_size)
-            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = critic_loss(
-                actor, qf1, qf2, qf1_target, qf2_target, alpha, args.gamma, b_obs, b_actions, b_next_obs, b_dones,
-                b_rewards, torch.randn(args.batch_size, act_dim, device=device))
-
-            # optimize the model
-            q_optimizer.zero_grad()
-            qf_loss.backward()
-            q_optimizer.step()
+            data = rb.sample(args.batch_size)
+            b_obs = data[0]
+            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
+                actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
+                torch.randn(args.batch_size, act_dim, device=device))
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
-                for p in q_params:  # the actor loss needs dQ/da only: no gradients for the critics' weights
-                    p.requires_grad_(False)
                 for _ in range(
                     args.policy_frequency
                 ):  # compensate for the delay by doing 'actor_update_interval' instead of 1
-                    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs,
-                                                       torch.randn(args.batch_size, act_dim, device=device))
-
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    actor_optimizer.step()
-
-                    if args.autotune:
-                        # on the log pi of this actor step, as SB3 (CleanRL draws it again after the step)
-                        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
-
-                        a_optimizer.zero_grad()
-                        alpha_loss.backward()
-                        a_optimizer.step()
-                        alpha = log_alpha.exp().detach()
-                for p in q_params:
-                    p.requires_grad_(True)
+                    actor_loss, log_pi, alpha_loss, alpha = update_actor(
+                        actor, qf1, qf2, actor_optimizer, alpha, b_obs, torch.randn(args.batch_size, act_dim, device=device),
+                        (log_alpha, a_optimizer, target_entropy) if args.autotune else None)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:
-                with torch.no_grad():  # one fused Polyak step: target + tau (param - target) = tau param + (1 - tau) target
-                    torch._foreach_lerp_(q_target_params, q_params, args.tau)
+                update_targets(q_target_params, q_params, args.tau)
             if compile_seconds is None and args.compile and iteration % args.policy_frequency == 0:
                 compile_seconds = time.time() - update_start  # the first full update compiles both losses
 

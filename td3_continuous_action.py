@@ -219,12 +219,10 @@ class ReplayBuffer:
                                                                   self.dones, self.rewards)]
 
 
-def final_observations(next_obs, infos):
-    """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
-    real_next_obs = next_obs.copy()
-    for idx in np.flatnonzero(infos.get("_final_obs", ())):
-        real_next_obs[idx] = infos["final_obs"][idx]
-    return real_next_obs
+def add_exploration_noise(actions, scale):
+    """actions + N(0, scale^2), an independent draw for every env and dimension (CleanRL's (act_dim,) draw
+    ``torch.normal(0, scale)`` would be shared by all envs of a vector step)."""
+    return actions + torch.randn_like(actions) * scale
 
 
 def final_observations(next_obs, infos):
@@ -320,7 +318,7 @@ if __name__ == "__main__":
         else:
             with torch.no_grad():
                 actions = actor(torch.Tensor(obs).to(device))
-                actions += torch.randn_like(actions) * actor.action_scale * args.exploration_noise  # a draw per env
+                actions = add_exploration_noise(actions, actor.action_scale * args.exploration_noise)
                 actions = actions.cpu().numpy().clip(low, high)
 
         # TRY NOT TO MODIFY: execute the game and log data.

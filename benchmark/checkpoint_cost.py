@@ -31,7 +31,7 @@ def measure(env_id, size):
         getattr(rb, name)[:] = rng.standard_normal(getattr(rb, name).shape, dtype=np.float32)
     rb.pos, rb.full = 0, True
     objects = {"actor": sac.Actor(envs), "qf1": sac.SoftQNetwork(envs), "qf2": sac.SoftQNetwork(envs), "rb": rb}
-    with tempfile.TemporaryDirectory(dir=".") as run_dir:
+    with tempfile.TemporaryDirectory() as run_dir:
         ckpt = confounding.Checkpointer(run_dir, args, sac.__file__)
         start = time.time()
         ckpt.save(ckpt.capture(objects, envs, iteration=0, global_step=size), size)

@@ -30,14 +30,59 @@ TINY_FLAGS = {
 }
 
 
-def run_script(script, *flags, cwd, check=True, timeout=600):
-    """Runs `python script flags...` in `cwd` with one torch thread; returns the CompletedProcess."""
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+def run_script(script, *flags, cwd, check=True, timeout=600, path=()):
+    """Runs `python script flags...` in `cwd` with one torch thread (and the folders `path` importable); returns the
+    CompletedProcess."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(ROOT), *map(str, path)]))
     proc = subprocess.run([sys.executable, str(ROOT / script), *map(str, flags)], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc
+
+
+TOY_ENVS = '''"""A user's own env module, named on the command line as toy_envs:Truncated-v0 (gym.make imports it)."""
+import gymnasium as gym
+import numpy as np
+
+
+class Constant(gym.Env):
+    """obs 0 and reward 1 at every step; each episode ends after one step, by a termination or by the time limit."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, terminate=False):
+        self.terminate = terminate
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(1, np.float32), 1.0, self.terminate, False, {}
+
+
+gym.register("Truncated-v0", entry_point=Constant, max_episode_steps=1)
+gym.register("Terminated-v0", entry_point=Constant, max_episode_steps=5, kwargs={"terminate": True})
+'''
+
+
+@pytest.fixture(scope="session")
+def toy_envs(tmp_path_factory):
+    """A folder holding the module toy_envs (TOY_ENVS), to put on PYTHONPATH."""
+    folder = tmp_path_factory.mktemp("user_module")
+    (folder / "toy_envs.py").write_text(TOY_ENVS)
+    return folder
+
+
+def last_scalar(cwd, run_name, tag):
+    """The last value a run logged under a TensorBoard tag."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(Path(cwd) / "runs" / run_name), size_guidance={"scalars": 0})
+    acc.Reload()
+    return acc.Scalars(tag)[-1].value
 
 
 def read_summary(cwd, run_name):

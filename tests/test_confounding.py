@@ -81,7 +81,20 @@ def test_episodic_constant_within_and_different_across_episodes():
         firsts.append(block[0])
     firsts = np.array(firsts)
     assert len(np.unique(firsts[:, 0])) == len(firsts)
-    assert 0.3 < firsts[:, 0].std() < 2.0
+    assert 0.7 < firsts[:, 0].std() < 1.3  # 10 episodes: a halved or doubled std fails
+
+
+@pytest.mark.parametrize("kind, flags, tol", [
+    ("episodic", {}, 0.2),  # 400 episode draws: standard error 0.05
+    ("ar1", {"rho": 0.8}, 0.1),  # about 2200 effective draws
+    ("ma", {"horizon": 2}, 0.15),  # std sqrt(3), correlated over 3 steps
+])
+def test_means_and_stds_of_confounders_with_memory(kind, flags, tol):
+    """Test that episodic, ar1 and ma u have the requested mean and their stated marginal std."""
+    u, _ = collect_u(20000, kind=kind, mean=0.5, std=1.0, **flags)
+    np.testing.assert_allclose(u.mean(0), 0.5, atol=tol)
+    expected = confounding.Confounder(kind, mean=0.5, std=1.0, **flags).marginal_std
+    np.testing.assert_allclose(u.std(0), expected, rtol=0.15)
 
 
 def test_clipping_to_action_bounds():
@@ -92,7 +105,8 @@ def test_clipping_to_action_bounds():
         infos = [env.step(np.full(2, 0.3))[-1] for _ in range(200)]
         sent = np.array(env.unwrapped.received)
         np.testing.assert_array_equal(sent, np.array([i["executed_action"] for i in infos]))
-        np.testing.assert_allclose(np.array([i["u"] for i in infos]), np.array([i["u"] for i in infos]))
+        u = np.array([i["u"] for i in infos])
+        assert len(np.unique(u)) == u.size and 0.8 < u.std() < 1.2  # fresh N(0, 1) draws, reported unclipped
         if clip:
             assert np.all(np.abs(sent) <= 0.4) and np.any(np.abs(sent) == 0.4)
             np.testing.assert_allclose(sent, np.clip(0.3 + np.array([i["u"] for i in infos]), -0.4, 0.4))

@@ -186,3 +186,27 @@ def test_dosac_variants_smoke(env_id, z_source, k, backdoor, workdir):
             assert np.isfinite(lq[key]), key
         for case in ("clean", "rho", "minus_rho"):
             assert np.isfinite(lq["eval"][case]["mean"]) and "closed_form" in lq["eval"][case]
+
+
+class LinearActor:
+    """A stand-in actor whose deterministic action is 0.5 s + z2 (the closed-form model's a without noise)."""
+
+    def get_action(self, x, z):
+        mean = 0.5 * x[:, :1] + z[:, 1:2]
+        return None, None, mean
+
+
+@pytest.mark.parametrize("z_source, slope", [("recon_self", 0.944), ("recon_shuffled", 0.5), ("buffer", 0.5)])
+def test_deterministic_action_draws_z_as_training_does(linear_gaussian, z_source, slope):
+    """Test that the evaluation's deterministic action uses z = E_phi[z | s] in paper mode (observational slope) and,
+    in the marginal z sources, an average over draws of z independent of s (interventional slope 0.5), the same draws
+    at every call and without touching the buffer's own generator."""
+    s, recon, rb = linear_gaussian
+    grid = torch.linspace(-1.5, 1.5, 31)[:, None]
+    before = rb.rng.bit_generator.state
+    actions = dosac.deterministic_action(LinearActor(), recon, rb, grid, z_source, 64, seed=1)
+    fit = np.polyfit(grid[:, 0].numpy(), actions[:, 0].numpy(), 1)[0]
+    assert abs(fit - slope) < (0.06 if z_source == "recon_self" else 1e-5), fit
+    assert rb.rng.bit_generator.state == before
+    again = dosac.deterministic_action(LinearActor(), recon, rb, grid.flip(0), z_source, 64, seed=1)
+    torch.testing.assert_close(again.flip(0), actions)  # a fixed function of the state: same draws every call

@@ -1,6 +1,8 @@
 """The optimised updates of SAC and DoSAC (closed-form log-density, in-place ReLU, fused Adam, frozen critics in
 the actor step, one fused Polyak step, optional torch.compile) against a straightforward reference on a fixed batch."""
 import math
+import os
+import shutil
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -80,46 +82,86 @@ def test_sac_losses_match_reference():
                                rtol=1e-5, atol=1e-5)
 
 
-def test_frozen_critics_and_fused_steps_match_plain_update():
-    """Test that the optimised sequence (fused Adam, critics frozen in the actor step, foreach Polyak) leaves the same
-    parameters as plain Adam, unfrozen critics and a per-tensor Polyak loop; and that freezing is undone after."""
+def plain_update(actor, qf1, qf2, qf1_t, qf2_t, q_opt, a_opt, log_alpha, al_opt, alpha, data, eps_q, eps_pi, z=None):
+    """CleanRL's update written out plainly: critic step, actor step with the critics unfrozen, alpha step on the
+    same log pi, then a per-tensor Polyak loop; z (K+1, B, z_dim) makes it DoSAC's (z_next = z for simplicity)."""
+    obs, act, next_obs, dones, rewards = data
+    extra = () if z is None else (z,)
+    loss = (dosac if z is not None else sac).critic_loss(actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, *data, eps_q,
+                                                          *extra)[0]
+    q_opt.zero_grad()
+    loss.backward()
+    q_opt.step()
+    pi, log_pi, _ = actor.get_action(obs, *((z[0], z[1:] if len(z) > 1 else None) if z is not None else ()), eps_pi)
+    actor_loss = (alpha * log_pi - torch.min(qf1(obs, pi), qf2(obs, pi))).mean()
+    a_opt.zero_grad()
+    actor_loss.backward()
+    a_opt.step()
+    alpha_loss = (-log_alpha.exp() * (log_pi.detach() - ACT)).mean()
+    al_opt.zero_grad()
+    alpha_loss.backward()
+    al_opt.step()
+    for net, target in ((qf1, qf1_t), (qf2, qf2_t)):
+        for p, t in zip(net.parameters(), target.parameters()):
+            t.data.copy_(0.005 * p.data + 0.995 * t.data)
+    return log_alpha.exp().detach()
+
+
+@pytest.mark.parametrize("module", [sac, dosac], ids=["sac", "dosac"])
+def test_scripts_update_functions_match_plain_update(module):
+    """Test that the scripts' own update_critics, update_actor (critics frozen, fused Adam, alpha on this step's
+    log pi) and update_targets (one fused lerp) leave the parameters and alpha of a plain CleanRL-style update after
+    three steps, and that the critics are trainable again and got no gradient from the actor step."""
     results = []
-    for optimised in (True, False):
-        actor, qf1, qf2, qf1_t, qf2_t = sac_nets(sac, sac.Actor)
-        q_params, qt_params = list(qf1.parameters()) + list(qf2.parameters()), list(qf1_t.parameters()) + list(qf2_t.parameters())
-        q_opt = torch.optim.Adam(q_params, lr=1e-3, fused=optimised)
-        a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3, fused=optimised)
-        alpha = torch.tensor(0.2)
+    for ours in (True, False):
+        torch.manual_seed(0)
+        actor = module.InterventionalActor(ENV, 32) if module is dosac else module.Actor(ENV, 32)
+        qf1, qf2, qf1_t, qf2_t = [module.SoftQNetwork(ENV, 32) for _ in range(4)]
+        q_params, qt_params = [*qf1.parameters(), *qf2.parameters()], [*qf1_t.parameters(), *qf2_t.parameters()]
+        q_opt = torch.optim.Adam(q_params, lr=1e-3, fused=ours)
+        a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3, fused=ours)
+        log_alpha = torch.zeros(1, requires_grad=True)
+        al_opt = torch.optim.Adam([log_alpha], lr=1e-3)
+        alpha = log_alpha.exp().detach()
         for step in range(3):
-            obs, act, next_obs, dones, rewards = batch(step)
+            data = batch(step)
             g = torch.Generator().manual_seed(100 + step)
-            loss = sac.critic_loss(actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards,
-                                   torch.randn(B, ACT, generator=g))[0]
-            q_opt.zero_grad()
-            loss.backward()
-            q_opt.step()
-            critic_grads = [p.grad.clone() for p in q_params]
-            if optimised:
-                for p in q_params:
-                    p.requires_grad_(False)
-            actor_loss, _ = sac.actor_loss_fn(actor, qf1, qf2, alpha, obs, torch.randn(B, ACT, generator=g))
-            a_opt.zero_grad()
-            actor_loss.backward()
-            a_opt.step()
-            if optimised:
-                for p in q_params:
-                    p.requires_grad_(True)
-                for p, g0 in zip(q_params, critic_grads):  # the actor step did not touch the critics' gradients
+            eps_q, eps_pi = torch.randn(B, ACT, generator=g), torch.randn(B, ACT, generator=g)
+            z = (torch.randn(3, B, OBS + ACT, generator=g),) if module is dosac else ()
+            if ours:
+                module.update_critics(actor, qf1, qf2, qf1_t, qf2_t, q_opt, alpha, 0.99, data, eps_q, *z)
+                critic_grads = [p.grad.clone() for p in q_params]
+                _, _, _, alpha = module.update_actor(actor, qf1, qf2, a_opt, alpha, data[0], eps_pi, *z,
+                                                     tune=(log_alpha, al_opt, -ACT))
+                assert all(p.requires_grad for p in q_params)
+                for p, g0 in zip(q_params, critic_grads):  # the actor step left the critics' gradients alone
                     assert torch.equal(p.grad, g0)
-                with torch.no_grad():
-                    torch._foreach_lerp_(qt_params, q_params, 0.005)
+                module.update_targets(qt_params, q_params, 0.005)
             else:
-                for p, t in zip(q_params, qt_params):
-                    t.data.copy_(0.005 * p.data + 0.995 * t.data)
-        assert all(p.requires_grad for p in q_params)
-        results.append([p.detach().clone() for net in (actor, qf1, qf2, qf1_t, qf2_t) for p in net.parameters()])
+                alpha = plain_update(actor, qf1, qf2, qf1_t, qf2_t, q_opt, a_opt, log_alpha, al_opt, alpha, data,
+                                     eps_q, eps_pi, *z)
+        results.append([alpha.clone()] + [p.detach().clone() for net in (actor, qf1, qf2, qf1_t, qf2_t)
+                                          for p in net.parameters()])
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_reconstructor_update_lowers_its_nll_and_touches_nothing_else():
+    """Test that DoSAC's update_reconstructor steps only the reconstructor, on the masked NLL of the real past."""
+    torch.manual_seed(0)
+    recon = dosac.Reconstructor(ENV, 32)
+    opt = torch.optim.Adam(list(recon.parameters()), lr=1e-2)
+    obs = torch.randn(B, OBS)
+    past, mask = torch.cat([obs, torch.zeros(B, ACT)], 1) * 0.5 + 1.0, torch.ones(B, 1)
+    mask[:8] = 0.0
+    first = dosac.update_reconstructor(recon, opt, obs, past, mask).item()
+    for _ in range(50):
+        last = dosac.update_reconstructor(recon, opt, obs, past, mask).item()
+    assert last < first - 1.0
+    # masked rows do not count: changing their target leaves the loss as it was
+    other = past.clone()
+    other[:8] += 100.0
+    assert recon.nll(obs, other, mask.view(-1)).item() == pytest.approx(recon.nll(obs, past, mask.view(-1)).item())
 
 
 @pytest.mark.parametrize("k", [0, 4])
@@ -162,8 +204,10 @@ def test_compiled_losses_match_eager():
         eps, alpha = torch.randn(B, ACT), torch.tensor(0.2)
         args = (actor, qf1, qf2, qf1_t, qf2_t, alpha, 0.99, obs, act, next_obs, dones, rewards, eps)
         compiled = compiled_critic(*args)[0]
-    except Exception as e:  # no C++ toolchain for inductor, say
-        pytest.skip(f"torch.compile is not available here: {type(e).__name__}: {e}")
+    except Exception as e:
+        if shutil.which(os.environ.get("CXX", "g++")) is None:  # inductor needs a C++ compiler; anything else fails
+            pytest.skip(f"no C++ compiler for torch.compile's inductor: {type(e).__name__}: {e}")
+        raise
     eager = sac.critic_loss(*args)[0]
     torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
     grads = []

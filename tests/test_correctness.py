@@ -1,0 +1,154 @@
+"""Defects found in review, each pinned by a test on the scripts' own code: what is learned, stored, bootstrapped
+and evaluated."""
+import importlib
+import os
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import confounding
+from conftest import last_scalar, read_summary, run_script
+
+OFF_POLICY = ["sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
+              "ddpg_continuous_action.py", "ace_continuous_action.py"]
+# one-step episodes of reward 1 at gamma 0.5: Q -> 1 / (1 - gamma) = 2 if the time limit bootstraps, 1 if a
+# termination; fast critics (lr 1e-2, tau 0.1) and no entropy bonus, so the value is reached in 600 updates
+BOOTSTRAP_FLAGS = ["--total-timesteps", "700", "--learning-starts", "100", "--batch-size", "32", "--gamma", "0.5",
+                   "--tau", "0.1", "--buffer-size", "1000", "--confounder", "none", "--eval-frequency", "0",
+                   "--eval-episodes", "1"]
+SCRIPT_FLAGS = {
+    "sac_continuous_action.py": ["--q-lr", "1e-2", "--no-autotune", "--alpha", "0", "--hidden-dim", "32"],
+    "dosac_continuous_action.py": ["--q-lr", "1e-2", "--no-autotune", "--alpha", "0", "--hidden-dim", "32"],
+    "ace_continuous_action.py": ["--q-lr", "1e-2", "--no-autotune", "--alpha", "0", "--hidden-dim", "32",
+                                 "--causal-method", "sink_lasso"],
+    "td3_continuous_action.py": ["--learning-rate", "1e-2"],
+    "ddpg_continuous_action.py": ["--learning-rate", "1e-2"],
+}
+
+
+@pytest.mark.parametrize("script", OFF_POLICY)
+def test_time_limit_bootstraps_and_termination_does_not(script, toy_envs, workdir):
+    """Test, on each off-policy script as a user runs it, that the critic learns Q = r / (1 - gamma) = 2 when every
+    episode is cut by a time limit (the target bootstraps) and Q = r = 1 when every episode terminates."""
+    values = {}
+    for env_id in ("Truncated-v0", "Terminated-v0"):
+        name = f"bootstrap_{env_id}_{script}"
+        run_script(script, *BOOTSTRAP_FLAGS, *SCRIPT_FLAGS[script], "--env-id", f"toy_envs:{env_id}",
+                   "--run-name", name, cwd=workdir, path=[toy_envs])
+        values[env_id] = last_scalar(workdir, name, "losses/qf1_values")
+    assert values["Truncated-v0"] == pytest.approx(2.0, abs=0.2), values
+    assert values["Terminated-v0"] == pytest.approx(1.0, abs=0.1), values
+
+
+def test_custom_env_id_from_a_users_module(toy_envs, workdir):
+    """Test that an id written module:Env-v0 (gym.make imports the module) passes the bad-input check and trains."""
+    run_script("sac_continuous_action.py", *BOOTSTRAP_FLAGS[:4], "--batch-size", "16", "--confounder", "iid",
+               "--eval-episodes", "1", "--env-id", "toy_envs:Truncated-v0", "--run-name", "custom", cwd=workdir,
+               path=[toy_envs])
+    summary = read_summary(workdir, "custom")
+    assert summary["eval"]["clean"]["returns"] == [1.0] and summary["args"]["env_id"] == "toy_envs:Truncated-v0"
+    proc = run_script("sac_continuous_action.py", "--env-id", "no_such_module:Env-v0", cwd=workdir, check=False)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: --env-id 'no_such_module:Env-v0' is not a gymnasium")
+
+
+class Recorder(gym.Env):
+    """Records every action it receives; reward -|a|^2 (a control cost on the action as given, as MuJoCo's)."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(np.array([-1.0, -0.5], np.float32), np.array([1.0, 0.5], np.float32))
+    received = []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        Recorder.received.append(np.array(action))
+        return np.zeros(2, np.float32), -float(np.sum(np.square(action))), False, False, {}
+
+
+gym.register("RecorderTest-v0", entry_point=Recorder, max_episode_steps=4)
+
+
+@pytest.mark.parametrize("kind", ["none", "iid"])
+def test_evaluate_clips_every_policy_to_the_action_box(kind):
+    """Test that evaluate sends the env no action outside its box, whatever the policy returns (PPO's mean action is
+    unbounded), so the clean and the confounded evaluation charge the same control cost."""
+    Recorder.received.clear()
+    out = confounding.evaluate(lambda x: np.array([[5.0, -3.0]]), "RecorderTest-v0", confounding.Confounder(kind, std=0.1),
+                               episodes=2, seed=0)
+    sent = np.array(Recorder.received)
+    assert len(sent) == 8 and np.all(np.abs(sent[:, 0]) <= 1.0) and np.all(np.abs(sent[:, 1]) <= 0.5)
+    if kind == "none":
+        np.testing.assert_array_equal(sent, np.tile([1.0, -0.5], (8, 1)))
+        assert out["returns"] == [pytest.approx(-4 * 1.25)] * 2
+
+
+@pytest.mark.parametrize("script", ["td3_continuous_action", "ddpg_continuous_action"])
+def test_exploration_noise_is_drawn_per_env(script):
+    """Test that TD3 / DDPG draw an independent exploration noise for each env and dimension, of the given scale."""
+    module = importlib.import_module(script)
+    torch.manual_seed(0)
+    scale = torch.tensor([0.1, 0.5])
+    noisy = module.add_exploration_noise(torch.zeros(4000, 2), scale)
+    assert not torch.equal(noisy[0], noisy[1])
+    torch.testing.assert_close(noisy.std(0), scale, rtol=0.05, atol=0.0)
+    assert abs(float(torch.corrcoef(noisy.T)[0, 1])) < 0.05
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
+def test_reward_normalisation_return_follows_gymnasium(script):
+    """Test that the running return behind reward normalisation is gymnasium's NormalizeReward one:
+    returns * gamma * (1 - terminated) + r, so a truncation does not reset it and a termination does."""
+    running_return = importlib.import_module(script).running_return
+    returns = np.array([2.0, 2.0, 2.0])
+    out = running_return(returns, np.array([1.0, 1.0, 1.0]), np.array([False, True, False]), 0.5)
+    np.testing.assert_allclose(out, [2.0, 1.0, 2.0])
+    wrapper = gym.wrappers.vector.NormalizeReward(gym.make_vec("Pendulum-v1", 1), gamma=0.5)
+    wrapper.reset(seed=0)
+    for _ in range(3):
+        wrapper.step(np.zeros((1, 1), np.float32))
+    # gymnasium's own accumulator after three steps of Pendulum matches ours fed the same rewards
+    env = gym.make_vec("Pendulum-v1", 1)
+    env.reset(seed=0)
+    ours = np.zeros(1)
+    for _ in range(3):
+        _, r, term, _, _ = env.step(np.zeros((1, 1), np.float32))
+        ours = running_return(ours, r, term, 0.5)
+    np.testing.assert_allclose(ours, wrapper.accumulated_reward)
+
+
+def _dead_pid():
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_checkpointer_removes_orphaned_temporary_files(tmp_path):
+    """Test that a Checkpointer removes the temporary files of dead processes, and keeps a live one's and others."""
+    run_dir = tmp_path / "runs" / "r"
+    run_dir.mkdir(parents=True)
+    dead, live = _dead_pid(), os.getppid()
+    names = [f"checkpoint.pt.tmp{dead}", f"checkpoint.pt.sum.tmp{dead}", f"summary.json.tmp{dead}",
+             f"checkpoint.pt.tmp{live}", "notes.tmp123", "checkpoint.pt"]
+    for n in names:
+        (run_dir / n).write_text("x")
+    args = SimpleNamespace(checkpoint_frequency=0)
+    ckpt = confounding.Checkpointer(str(run_dir), args, "sac_continuous_action.py")
+    assert sorted(os.listdir(run_dir)) == sorted(names[3:])
+    assert ckpt.remove_orphans() == []
+
+
+def test_no_stray_files_tracked():
+    """Test that git tracks no temporary file or folder (a killed benchmark once left tmp*/checkpoint.pt.tmp*)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(["git", "ls-files"], cwd=root, capture_output=True, text=True)
+    if proc.returncode != 0:
+        pytest.skip("not a git checkout")
+    stray = [f for f in proc.stdout.splitlines() if ".tmp" in f or f.split("/")[0].startswith("tmp")]
+    assert stray == []
