@@ -20,6 +20,10 @@ CASES = {
     "dosac_continuous_action.py": ["--env-id", "Hopper-v4", "--confounder", "ar1", "--n-pseudo-past", "2",
                                    "--z-source", "buffer", "--total-timesteps", "900"],
     "ppo_continuous_action.py": ["--env-id", "Pendulum-v1", "--total-timesteps", "1024"],
+    "rpo_continuous_action.py": ["--env-id", "Pendulum-v1", "--total-timesteps", "1024"],
+    "td3_continuous_action.py": ["--env-id", "Pendulum-v1", "--num-envs", "2", "--total-timesteps", "900"],
+    "ddpg_continuous_action.py": ["--env-id", "Pendulum-v1", "--total-timesteps", "900"],
+    "ace_continuous_action.py": ["--env-id", "Pendulum-v1", "--total-timesteps", "900"],
 }
 
 
@@ -27,16 +31,18 @@ def flags(script):
     return [*TINY_FLAGS[script], *CASES[script], "--checkpoint-frequency", "100"]
 
 
-def interrupt(script, args, run_name, cwd):
-    """Starts the run, sends SIGTERM once its first checkpoint exists, and returns the process's exit status."""
+def interrupt(script, args, run_name, cwd, sig=signal.SIGTERM, marker="checkpoint.pt.sum"):
+    """Starts the run, sends sig once the file marker exists in its folder (its first checkpoint), and returns the
+    process's exit status and stderr (the events file, written once the signal handlers are in place, marks a
+    run under way)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, str(ROOT / script), *args, "--run-name", run_name], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    marker = Path(cwd) / "runs" / run_name / "checkpoint.pt.sum"
+    folder = Path(cwd) / "runs" / run_name
     deadline = time.time() + 120
-    while not marker.exists() and proc.poll() is None and time.time() < deadline:
+    while not any(folder.glob(marker)) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     return proc.returncode, err
 
@@ -67,8 +73,21 @@ def test_sigterm_then_resume_gives_the_same_numbers(script, straight, tmp_path):
     assert f"resuming from runs/run/checkpoint.pt at step {step}" in proc.stderr
     resumed, reference = read_summary(tmp_path, "run"), read_summary(straight, f"straight_{script}")
     assert numbers(resumed) == numbers(reference)
-    assert resumed["checkpoints"]["envs_restored"] == [True]
+    assert resumed["checkpoints"]["envs_restored"] == [True] * resumed["args"]["num_envs"]
     assert not (tmp_path / "runs/run/checkpoint.pt").exists()  # removed once the summary is written
+
+
+def test_sigint_and_no_periodic_checkpoints_still_resume(straight, tmp_path):
+    """Test that SIGINT (Ctrl-C) checkpoints and exits 75 as SIGTERM does, with --checkpoint-frequency 0 (no periodic
+    checkpoint was written before the signal), and that the rerun resumes to the uninterrupted numbers."""
+    script = "sac_continuous_action.py"
+    args = [*flags(script), "--checkpoint-frequency", "0"]
+    rc, err = interrupt(script, args, "run", tmp_path, sig=signal.SIGINT, marker="events.out.tfevents.*")
+    assert rc == EXIT_INTERRUPTED and "SIGINT: checkpointing" in err, err
+    assert not (tmp_path / "runs/run/checkpoint.prev.pt").exists()  # one checkpoint only: the signal's
+    proc = run_script(script, *args, "--run-name", "run", cwd=tmp_path)
+    assert "resuming from runs/run/checkpoint.pt" in proc.stderr
+    assert numbers(read_summary(tmp_path, "run")) == numbers(read_summary(straight, f"straight_{script}"))
 
 
 def test_damaged_checkpoint_falls_back_then_refuses_then_starts_clean(straight, tmp_path):
