@@ -63,7 +63,17 @@ class Constant(gym.Env):
         return np.zeros(1, np.float32), 1.0, self.terminate, False, {}
 
 
+class FailsInEvaluation(Constant):
+    """Trains as Constant with 10-step episodes; refuses the evaluation's reset seeds (10000 and up)."""
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None and seed >= 10000:
+            raise RuntimeError("evaluation episodes are refused by this test env")
+        return super().reset(seed=seed, options=options)
+
+
 gym.register("Truncated-v0", entry_point=Constant, max_episode_steps=1)
+gym.register("FailsInEvaluation-v0", entry_point=FailsInEvaluation, max_episode_steps=10)
 gym.register("Terminated-v0", entry_point=Constant, max_episode_steps=5, kwargs={"terminate": True})
 '''
 

@@ -152,3 +152,15 @@ def test_no_stray_files_tracked():
         pytest.skip("not a git checkout")
     stray = [f for f in proc.stdout.splitlines() if ".tmp" in f or f.split("/")[0].startswith("tmp")]
     assert stray == []
+
+
+def test_clean_and_confounded_evaluations_start_from_the_same_states():
+    """Test that evaluation episode i starts from the same state clean and confounded (seed + 10000 + i for both)."""
+    starts = {}
+    for kind in ("none", "ar1"):
+        seen = []
+        confounding.evaluate(lambda x: seen.append(x.copy()) or np.zeros((1, 1)), "Pendulum-v1",
+                             confounding.Confounder(kind, std=0.5, rho=0.5), episodes=3, seed=7)
+        starts[kind] = np.concatenate(seen[::200])  # Pendulum's episodes last 200 steps
+    np.testing.assert_array_equal(starts["none"], starts["ar1"])
+    assert len(np.unique(starts["none"][:, 0])) == 3  # and the episodes differ from each other

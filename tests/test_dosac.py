@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import confounding
 import dosac_continuous_action as dosac
 from conftest import TINY, assert_eval_finite, read_summary, run_script
 
@@ -182,10 +183,18 @@ def test_dosac_variants_smoke(env_id, z_source, k, backdoor, workdir):
     if env_id.startswith("Confounded"):
         lq = summary["lq"]
         assert lq["k_do"] == 1.0 and lq["rho"] == 0.8 and lq["sigma"] == 0.5
-        for key in ("k_hat", "k_obs", "data_slope", "lambda"):
+        for key in ("k_hat", "k_obs", "data_slope", "lambda", "k_critic", "lambda_critic"):
             assert np.isfinite(lq[key]), key
-        for case in ("clean", "rho", "minus_rho"):
-            assert np.isfinite(lq["eval"][case]["mean"]) and "closed_form" in lq["eval"][case]
+        assert lq["lambda"] == pytest.approx(confounding.lq_lambda(lq["k_hat"], 1.0, lq["k_obs"]))
+        for case, rho, sigma in (("clean", 0.0, 0.0), ("rho", 0.8, 0.5), ("minus_rho", -0.8, 0.5)):
+            assert np.isfinite(lq["eval"][case]["mean"])
+            closed = lq["eval"][case]["closed_form"]
+            if abs(1.0 - lq["k_hat"]) < 1.0:  # a stabilising gain: the exact 50-step return of gain k_hat
+                assert closed == pytest.approx(confounding.lq_return(lq["k_hat"], rho, 1.0, sigma, 0.0))
+            else:
+                assert np.isnan(closed)
+        assert [p["step"] for p in summary["eval"]["periodic"]] == [250, 500]
+        assert all(np.isfinite(p["k_hat"]) and np.isfinite(p["k_critic"]) for p in summary["eval"]["periodic"])
 
 
 class LinearActor:

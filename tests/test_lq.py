@@ -100,3 +100,19 @@ def test_make_maps_confounder_flags_onto_the_env():
     assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("iid", rho=0.6)).unwrapped.rho == 0.0
     with pytest.raises(ValueError, match="carries its own zero-mean AR"):
         confounding.make("ConfoundedLQ-v0", confounding.Confounder("episodic"))
+
+
+def test_gains_of_a_known_policy_and_critic():
+    """Test that lq_gains reads k_hat off the policy's slope and k_critic off argmax_a Q(s, a) over the state grid:
+    a = -1.3 s and Q = -(s + a + 0.4 s)^2 (greedy a = -1.4 s) give 1.3 and 1.4, and lambda from the data slope."""
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("ConfoundedLQ-v0", rho=0.8, sigma=0.5)])
+    envs.reset(seed=0)
+    for _ in range(300):
+        envs.step(np.zeros((1, 1), np.float32))
+    gains = confounding.lq_gains(lambda x: -1.3 * x, lambda s, a: -((s + a + 0.4 * s) ** 2)[:, 0], envs)
+    assert gains["k_hat"] == pytest.approx(1.3, abs=1e-6)
+    assert gains["k_critic"] == pytest.approx(1.4, abs=0.005)  # the action grid's step
+    c = envs.envs[0].unwrapped.data_slope
+    assert gains["k_obs"] == pytest.approx(1.0 + c) and c > 0  # the data slope of the steps just taken
+    assert gains["lambda_critic"] == pytest.approx((gains["k_critic"] - 1.0) / c)
+    assert confounding.lq_gains(lambda x: -x, None, envs)["k_critic"] is None

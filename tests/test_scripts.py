@@ -37,7 +37,7 @@ def test_smoke_reaches_every_path(script, workdir):
     assert len(steps) == 2 and steps[-1] == summary["global_step"]
     assert summary["train"]["episodes"] == 2 and all(math.isfinite(r) for r in summary["train"]["last_returns"])
     assert summary["eval"]["confounder"]["kind"] == "ar1"
-    assert Path(summary["model_path"]).is_absolute() or (workdir / summary["model_path"]).is_file()
+    assert (workdir / summary["model_path"]).is_file() and (workdir / summary["model_path"]).stat().st_size > 1000
     tags = scalar_tags(workdir, name)
     for tag in SHARED_TAGS + SCRIPTS[script]:
         assert tags.get(tag, 0) >= 1, f"{tag} not logged; got {sorted(tags)}"
@@ -127,11 +127,53 @@ CASES += [("ace_continuous_action.py", ["--causal-method", "pc"], "--causal-meth
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
-def test_bad_input_one_line_no_traceback(script, flags, message, workdir):
-    """Test that bad input exits non-zero with one clear line on stderr and no traceback."""
-    proc = run_script(script, "--env-id", "Pendulum-v1", *flags, cwd=workdir, check=False)
-    assert proc.returncode != 0
+def test_bad_input_one_line_no_traceback(script, flags, message, tmp_path):
+    """Test that bad input exits with status 2 and one clear line on stderr, no traceback, before writing anything."""
+    proc = run_script(script, "--env-id", "Pendulum-v1", *flags, cwd=tmp_path, check=False)
+    assert proc.returncode == 2
+    assert list(tmp_path.iterdir()) == []  # no runs/ folder, no events file, no checkpoint
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     errors = [line for line in lines if line.startswith("error:")]
     assert len(errors) == 1 and message in errors[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_shared_flags_reach_the_summary(workdir):
+    """Test that the confounder mean, every --eval-confounder-* override, --torch-threads and --compile act: the
+    summary records the confounders built from them, and the compiled run times its compilation."""
+    name = "flags_sac"
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Pendulum-v1",
+               "--confounder", "iid", "--confounder-mean", "0.3", "--confounder-std", "0.2", "--eval-confounder", "ar1",
+               "--eval-confounder-mean", "-0.2", "--eval-confounder-std", "0.4", "--eval-confounder-rho", "0.5",
+               "--eval-confounder-horizons", "1", "--torch-threads", "2", "--compile", "--run-name", name, cwd=workdir)
+    summary = read_summary(workdir, name)
+    train, ev = summary["eval"]["train_confounder"], summary["eval"]["confounder"]
+    assert (train["kind"], train["mean"], train["std"]) == ("iid", 0.3, 0.2)
+    assert (ev["kind"], ev["mean"], ev["std"], ev["rho"]) == ("ar1", -0.2, 0.4, 0.5)
+    assert summary["eval"]["sweep_horizon"][0]["confounder_horizon"] == 1
+    assert summary["args"]["torch_threads"] == 2 and summary["compile_seconds"] > 0
+
+
+def test_eval_confounder_horizon_override(workdir):
+    """Test that --eval-confounder-horizon sets the ma horizon of the confounded evaluation (DoSAC, PPO share it)."""
+    for script in ("dosac_continuous_action.py", "ppo_continuous_action.py"):
+        name = f"horizon_{script}"
+        run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "ma",
+                   "--confounder-horizon", "1", "--eval-confounder-horizon", "4", "--eval-frequency", "0",
+                   "--run-name", name, cwd=workdir)
+        ev = read_summary(workdir, name)["eval"]
+        assert ev["train_confounder"]["horizon"] == 1 and ev["confounder"]["horizon"] == 4
+        assert ev["confounder"]["marginal_std"] == pytest.approx(5**0.5)
+
+
+def test_late_failure_keeps_weights_and_summary(toy_envs, tmp_path):
+    """Test that when the final evaluation fails, the weights are already saved and summary.json is written all the
+    same (with the training figures), and the run exits non-zero."""
+    proc = run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id",
+                      "toy_envs:FailsInEvaluation-v0", "--confounder", "none", "--eval-frequency", "0",
+                      "--save-model", "--run-name", "late", cwd=tmp_path, path=[toy_envs], check=False)
+    assert proc.returncode != 0 and "evaluation episodes are refused" in proc.stderr
+    summary = read_summary(tmp_path, "late")
+    assert "eval" not in summary and summary["train"]["episodes"] > 0 and summary["global_step"] == 500
+    assert (tmp_path / summary["model_path"]).is_file()
+    assert not (tmp_path / "runs/late/checkpoint.pt").exists()
