@@ -159,3 +159,34 @@ def test_sweep_on_a_real_slurm_cluster(slurm, tmp_path):
     check_report_matches_runs(cwd, "tiny")
     again = sweep(*SWEEP, "--name", "tiny", "--slurm", *TINY_RUN, cwd=cwd, env=slurm)
     assert again.returncode == 0 and "0 to run" in again.stdout
+
+
+@pytest.mark.parametrize("experiment, expected", [
+    ("paper-confounded", ["--total-timesteps 2000000", "--confounder iid --confounder-mean 0 --confounder-std 1.0"]),
+    ("paper-clean", ["--total-timesteps 2000000", "--confounder none --eval-confounder iid --eval-confounder-std 1.0"]),
+])
+def test_paper_experiments_pass_the_papers_protocol(experiment, expected, tmp_path):
+    """Test that paper-confounded (Tables 1-2) and paper-clean (the appendix tables) give every run the paper's
+    budget and confounders, and no sensitivity sweep."""
+    proc = sweep("--experiment", experiment, "--algos", "sac", "--env-ids", "Walker2d-v4", "--seeds", "1",
+                 "--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    command = proc.stdout.splitlines()[1]
+    assert all(e in command for e in expected), command
+    assert "--eval-confounder-stds" not in command and not (tmp_path / "runs").exists()
+
+
+def test_confounded_lq_experiment_cells(tmp_path):
+    """Test that confounded-lq plans its own cells (each its --exp-name) at its budget, and --cells picks some."""
+    proc = sweep("--experiment", "confounded-lq", "--seeds", "1", "2", "--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "confounded-lq: 30 runs, 0 already done, 30 to run"
+    qexec = [line for line in lines if "--exp-name rho0.8_g0_sac_qexec " in line]
+    assert len(qexec) == 2 and "sac_continuous_action.py --env-id ConfoundedLQ-v0" in qexec[0]
+    assert "--critic-action executed" in qexec[0] and "--confounder-rho 0.8 --gamma 0" in qexec[0]
+    assert all("--total-timesteps 12000" in line for line in lines[1:])
+    picked = sweep("--experiment", "confounded-lq", "--cells", "rho0_g0_sac", "--seeds", "1", "--dry-run", cwd=tmp_path)
+    assert picked.stdout.splitlines()[0] == "confounded-lq: 1 runs, 0 already done, 1 to run"
+    bad = sweep("--experiment", "confounded-lq", "--cells", "rho9_sac", "--dry-run", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: unknown cell rho9_sac")
