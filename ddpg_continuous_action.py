@@ -24,39 +24,15 @@ import torch.optim as optim
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
+import checkpoints
 import confounding
+import experiment
 
 
 @dataclass
-class Args:
+class Args(experiment.RunArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch, envs, confounder, replay sampling)"""
-    torch_deterministic: bool = True
-    """if toggled, sets `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled and a GPU is present, cuda is used"""
-    torch_threads: int = 1
-    """torch CPU threads; 1 is the safe default beside other busy processes (see README, Speed)"""
-    track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -e .[tracking]`)"""
-    wandb_project_name: str = "dosac"
-    """the wandb's project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of wandb's project"""
-    capture_video: bool = False
-    """whether to capture videos of the agent performances (check out `videos` folder)"""
-    save_model: bool = False
-    """whether to save the model weights into `runs/{run_name}`"""
-    run_name: str | None = None
-    """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
-    progress: bool = True
-    """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
-    checkpoint_frequency: int = 100000
-    """write runs/{run_name}/checkpoint.pt every this many steps (0: only on SIGTERM / SIGINT)"""
-    resume: bool = True
-    """continue from runs/{run_name}/checkpoint.pt when there is one (--no-resume starts over)"""
 
     # Algorithm specific arguments
     env_id: str = "Hopper-v4"
@@ -82,54 +58,10 @@ class Args:
     policy_frequency: int = 2
     """the frequency of training policy (delayed)"""
 
+    # What the critics learn from (README, "Where the bias lives")
     critic_action: str = "nominal"
     """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
     oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
-
-    # Confounder (confounding.py): the environment receives a + u
-    confounder: str = "iid"
-    """confounder kind during training: none, iid (the paper), ar1, episodic, ma, replace"""
-    confounder_mean: float = 0.0
-    """mean mu of u (paper: 0)"""
-    confounder_std: float = 1.0
-    """std sigma of u (paper: 1.0 for MuJoCo, 0.2 for LunarLander); for ma, the std of each draw"""
-    confounder_rho: float = 0.8
-    """lag-1 correlation of the ar1 confounder, |rho| < 1"""
-    confounder_clip: bool = True
-    """clip a + u to the action bounds"""
-    confounder_horizon: int = 0
-    """ma: the number H of past draws that enter u_t (H = 0 is iid)"""
-    confounder_ma_average: bool = False
-    """ma: average the H + 1 draws instead of summing them"""
-    confounder_shared: bool = False
-    """one scalar draw broadcast to every action dimension (Swamy et al. 2022)"""
-    confounder_prob: float = 0.0
-    """replace: probability alpha that the executed action is uniform in the box (Tessler et al. 2019)"""
-
-    # Evaluation (deterministic policy, raw returns, seeds disjoint from training's)
-    eval_episodes: int = 10
-    """episodes per evaluation"""
-    eval_frequency: int = 10000
-    """evaluate clean and confounded every this many steps (eval/... tags); 0 turns it off"""
-    eval_confounder: str | None = None
-    """kind of the confounded evaluation; default the training one (iid when training is clean)"""
-    eval_confounder_mean: float | None = None
-    """mean of the confounded evaluation; default the training one"""
-    eval_confounder_std: float | None = None
-    """std of the confounded evaluation; default the training one"""
-    eval_confounder_rho: float | None = None
-    """rho of the confounded evaluation; default the training one"""
-    eval_confounder_horizon: int | None = None
-    """ma horizon H of the confounded evaluation; default the training one"""
-    eval_confounder_prob: float | None = None
-    """replace probability alpha of the confounded evaluation; default the training one"""
-    eval_confounder_stds: tuple[float, ...] = ()
-    """stds of the final sensitivity sweep (paper Fig. 4: 0.3 0.6 ... 2.4 for MuJoCo)"""
-    eval_confounder_horizons: tuple[int, ...] = ()
-    """ma horizons H of a final sweep (kind ma, the other parameters of the confounded evaluation)"""
-    eval_confounder_probs: tuple[float, ...] = ()
-    """replace probabilities alpha of a final sweep (kind replace; Tessler et al.'s robustness control)"""
-
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder):
@@ -232,7 +164,7 @@ def final_observations(next_obs, infos):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    confounding.check_args(args)
+    experiment.check_args(args)
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
@@ -240,7 +172,7 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, monitor_gym=True, save_code=True)
-    ckpt = confounding.Checkpointer(run_dir, args, __file__)
+    ckpt = checkpoints.Checkpointer(run_dir, args, __file__)
     resume_state = ckpt.load()  # None: a fresh start
     # resuming, hide the events an interrupted run wrote after its checkpoint
     writer = SummaryWriter(run_dir, purge_step=resume_state["loop"]["global_step"] if resume_state else None)
@@ -259,7 +191,7 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
-    confounder = confounding.confounder_from_args(args)
+    confounder = experiment.confounder_from_args(args)
     envs = gym.vector.SyncVectorEnv(
         [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder) for i in range(args.num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -292,7 +224,7 @@ if __name__ == "__main__":
     objects = {"actor": actor, "target_actor": target_actor, "qf1": qf1, "qf1_target": qf1_target,
                "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "rb": rb}
     start_time = time.time()
-    progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
+    progress = experiment.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns, learning_start_time = [], [], None
     global_step, actor_loss = 0, torch.tensor(float("nan"))
 
@@ -370,7 +302,7 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
-            confounding.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
+            experiment.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
                                             critic, envs)
         progress.update(global_step + args.num_envs, train_returns[-1] if train_returns else None)
         if ckpt.due(global_step + args.num_envs):  # at the end of a step: what it captures resumes exactly
@@ -381,7 +313,7 @@ if __name__ == "__main__":
                 progress.close()
                 writer.close()
                 envs.close()
-                sys.exit(confounding.EXIT_INTERRUPTED)
+                sys.exit(checkpoints.EXIT_INTERRUPTED)
 
     global_step = args.total_timesteps // args.num_envs * args.num_envs
     progress.close()
@@ -403,11 +335,11 @@ if __name__ == "__main__":
         print(f"model saved to {model_path}")
         fields["model_path"] = model_path
     try:
-        fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
+        fields["eval"] = experiment.final_evaluation(policy, args) | {"periodic": eval_history}
         if args.env_id == confounding.LQ_ID:
-            fields["lq"] = confounding.lq_report(policy, args, envs, critic)
+            fields["lq"] = experiment.lq_report(policy, args, envs, critic)
     finally:
-        path = confounding.write_summary(run_dir, args, **fields)
+        path = experiment.write_summary(run_dir, args, **fields)
         ckpt.remove()  # complete: the summary holds the results
         envs.close()
         writer.close()

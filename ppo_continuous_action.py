@@ -25,40 +25,15 @@ import tyro
 from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
+import checkpoints
 import confounding
+import experiment
 
 
 @dataclass
-class Args:
+class Args(experiment.RunArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch, envs, confounder, replay sampling)"""
-    torch_deterministic: bool = True
-    """if toggled, sets `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled and a GPU is present, cuda is used"""
-    torch_threads: int = 1
-    """torch CPU threads; 1 is the safe default beside other busy processes (see README, Speed)"""
-    track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases (`pip install -e .[tracking]`)"""
-    wandb_project_name: str = "dosac"
-    """the wandb's project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of wandb's project"""
-    capture_video: bool = False
-    """whether to capture videos of the agent performances (check out `videos` folder)"""
-    save_model: bool = False
-    """whether to save the model weights into `runs/{run_name}`"""
-    run_name: str | None = None
-    """the run folder under `runs/`; default CleanRL's `{env_id}__{exp_name}__{seed}__{time}`"""
-    progress: bool = True
-    """show a progress line (steps, steps/s, last return, time left) when stderr is a terminal"""
-    checkpoint_frequency: int = 100000
-    """write runs/{run_name}/checkpoint.pt every this many steps, at the end of a rollout's update (0: only on
-    SIGTERM / SIGINT, which wait for the end of the current rollout)"""
-    resume: bool = True
-    """continue from runs/{run_name}/checkpoint.pt when there is one (--no-resume starts over)"""
 
     # Algorithm specific arguments
     env_id: str = "HalfCheetah-v4"
@@ -97,51 +72,6 @@ class Args:
     """the target KL divergence threshold"""
     bootstrap_truncation: bool = True
     """a time-limit truncation adds gamma V(s_T) to the last reward; off, it counts as a termination (CleanRL)"""
-
-    # Confounder (confounding.py): the environment receives a + u
-    confounder: str = "iid"
-    """confounder kind during training: none, iid (the paper), ar1, episodic, ma, replace"""
-    confounder_mean: float = 0.0
-    """mean mu of u (paper: 0)"""
-    confounder_std: float = 1.0
-    """std sigma of u (paper: 1.0 for MuJoCo, 0.2 for LunarLander); for ma, the std of each draw"""
-    confounder_rho: float = 0.8
-    """lag-1 correlation of the ar1 confounder, |rho| < 1"""
-    confounder_clip: bool = True
-    """clip a + u to the action bounds"""
-    confounder_horizon: int = 0
-    """ma: the number H of past draws that enter u_t (H = 0 is iid)"""
-    confounder_ma_average: bool = False
-    """ma: average the H + 1 draws instead of summing them"""
-    confounder_shared: bool = False
-    """one scalar draw broadcast to every action dimension (Swamy et al. 2022)"""
-    confounder_prob: float = 0.0
-    """replace: probability alpha that the executed action is uniform in the box (Tessler et al. 2019)"""
-
-    # Evaluation (deterministic policy, raw returns, seeds disjoint from training's)
-    eval_episodes: int = 10
-    """episodes per evaluation"""
-    eval_frequency: int = 10000
-    """evaluate clean and confounded every this many steps (eval/... tags); 0 turns it off"""
-    eval_confounder: str | None = None
-    """kind of the confounded evaluation; default the training one (iid when training is clean)"""
-    eval_confounder_mean: float | None = None
-    """mean of the confounded evaluation; default the training one"""
-    eval_confounder_std: float | None = None
-    """std of the confounded evaluation; default the training one"""
-    eval_confounder_rho: float | None = None
-    """rho of the confounded evaluation; default the training one"""
-    eval_confounder_horizon: int | None = None
-    """ma horizon H of the confounded evaluation; default the training one"""
-    eval_confounder_prob: float | None = None
-    """replace probability alpha of the confounded evaluation; default the training one"""
-    eval_confounder_stds: tuple[float, ...] = ()
-    """stds of the final sensitivity sweep (paper Fig. 4: 0.3 0.6 ... 2.4 for MuJoCo)"""
-    eval_confounder_horizons: tuple[int, ...] = ()
-    """ma horizons H of a final sweep (kind ma, the other parameters of the confounded evaluation)"""
-    eval_confounder_probs: tuple[float, ...] = ()
-    """replace probabilities alpha of a final sweep (kind replace; Tessler et al.'s robustness control)"""
-
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder):
@@ -247,7 +177,7 @@ def bootstrap_truncated(rewards, terminations, truncations, infos, value_fn, gam
 if __name__ == "__main__":
     args = tyro.cli(Args)
     batch_size = int(args.num_envs * args.num_steps)
-    confounding.check_args(
+    experiment.check_args(
         args,
         minimum={"num_steps": 1, "num_minibatches": 1, "update_epochs": 1},
         require=[
@@ -266,7 +196,7 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, monitor_gym=True, save_code=True)
-    ckpt = confounding.Checkpointer(run_dir, args, __file__)
+    ckpt = checkpoints.Checkpointer(run_dir, args, __file__)
     resume_state = ckpt.load()  # None: a fresh start
     # resuming, hide the events an interrupted run wrote after its checkpoint
     writer = SummaryWriter(run_dir, purge_step=resume_state["loop"]["global_step"] if resume_state else None)
@@ -285,7 +215,7 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
-    confounder = confounding.confounder_from_args(args)
+    confounder = experiment.confounder_from_args(args)
     envs = gym.vector.SyncVectorEnv(
         [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder) for i in range(args.num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -311,7 +241,7 @@ if __name__ == "__main__":
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
 
     start_time = time.time()
-    progress = confounding.Progress(args.total_timesteps, enabled=None if args.progress else False)
+    progress = experiment.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns = [], []
 
     # TRY NOT TO MODIFY: start the game
@@ -463,7 +393,7 @@ if __name__ == "__main__":
         writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
 
         if args.eval_frequency and global_step // args.eval_frequency > (global_step - batch_size) // args.eval_frequency:
-            confounding.periodic_evaluation(policy, args, writer, global_step, eval_history)
+            experiment.periodic_evaluation(policy, args, writer, global_step, eval_history)
         progress.update(global_step, train_returns[-1] if train_returns else None)
         if ckpt.due(global_step):  # at the end of an update: what it captures resumes exactly
             ckpt.save(ckpt.capture(objects, envs, iteration=iteration + 1, global_step=global_step, next_obs=next_obs,
@@ -474,7 +404,7 @@ if __name__ == "__main__":
                 progress.close()
                 writer.close()
                 envs.close()
-                sys.exit(confounding.EXIT_INTERRUPTED)
+                sys.exit(checkpoints.EXIT_INTERRUPTED)
 
     progress.close()
     wall_time = elapsed_before + time.time() - start_time
@@ -494,11 +424,11 @@ if __name__ == "__main__":
         print(f"model saved to {model_path}")
         fields["model_path"] = model_path
     try:
-        fields["eval"] = confounding.final_evaluation(policy, args) | {"periodic": eval_history}
+        fields["eval"] = experiment.final_evaluation(policy, args) | {"periodic": eval_history}
         if args.env_id == confounding.LQ_ID:
-            fields["lq"] = confounding.lq_report(policy, args, envs)
+            fields["lq"] = experiment.lq_report(policy, args, envs)
     finally:
-        path = confounding.write_summary(run_dir, args, **fields)
+        path = experiment.write_summary(run_dir, args, **fields)
         ckpt.remove()  # complete: the summary holds the results
         envs.close()
         writer.close()

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import checkpoints  # noqa: E402
 import confounding  # noqa: E402
 import sac_continuous_action as sac  # noqa: E402
 
@@ -32,7 +33,7 @@ def measure(env_id, size):
     rb.pos, rb.full = 0, True
     objects = {"actor": sac.Actor(envs), "qf1": sac.SoftQNetwork(envs), "qf2": sac.SoftQNetwork(envs), "rb": rb}
     with tempfile.TemporaryDirectory() as run_dir:
-        ckpt = confounding.Checkpointer(run_dir, args, sac.__file__)
+        ckpt = checkpoints.Checkpointer(run_dir, args, sac.__file__)
         start = time.time()
         ckpt.save(ckpt.capture(objects, envs, iteration=0, global_step=size), size)
         write = time.time() - start
@@ -48,7 +49,7 @@ if __name__ == "__main__":
     p.add_argument("--env-ids", nargs="+", default=["Hopper-v4", "Humanoid-v4"])
     p.add_argument("--buffer-size", type=int, default=1_000_000)
     args = p.parse_args()
-    print(f"| env | transitions | checkpoint MiB | write s (incl. CRC) | read + verify s |\n|---|---|---|---|---|")
+    print("| env | transitions | checkpoint MiB | write s (incl. CRC) | read + verify s |\n|---|---|---|---|---|")
     for env_id in args.env_ids:
         mib, write, read = measure(env_id, args.buffer_size)
         print(f"| {env_id} | {args.buffer_size} | {mib:.0f} | {write:.1f} | {read:.1f} |", flush=True)

@@ -13,6 +13,7 @@ return, periodic clean and confounded evaluation: paper Fig. 3) and the sensitiv
 import argparse
 import json
 import sys
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -51,8 +52,10 @@ def _interval(values, aggregate, reps=REPS, seed=0):
     from rliable import library as rly
 
     scores = {"x": np.asarray(values, dtype=float).reshape(-1, 1)}  # (runs, tasks)
-    point, ci = rly.get_interval_estimates(scores, lambda x: np.array([aggregate(x)]), reps=reps,
-                                           random_state=np.random.RandomState(seed))
+    with warnings.catch_warnings():  # arch's notice about its future default generator
+        warnings.simplefilter("ignore", FutureWarning)
+        point, ci = rly.get_interval_estimates(scores, lambda x: np.array([aggregate(x)]), reps=reps,
+                                               random_state=np.random.RandomState(seed))
     return float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0])
 
 
@@ -77,8 +80,10 @@ def improvement(x, y, reps=REPS, seed=0):
     from rliable import metrics
 
     pair = {"x,y": (np.asarray(x, dtype=float).reshape(-1, 1), np.asarray(y, dtype=float).reshape(-1, 1))}
-    point, ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=reps,
-                                           random_state=np.random.RandomState(seed))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        point, ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=reps,
+                                               random_state=np.random.RandomState(seed))
     return float(point["x,y"]), float(ci["x,y"][0]), float(ci["x,y"][1])
 
 
@@ -98,8 +103,91 @@ def cells(runs):
             mean, se = mean_se(scores)
             value, lo, hi = iqm_ci(scores)
             cell[name] = {"scores": scores, "mean": mean, "se": se, "iqm": value, "iqm_ci": [lo, hi]}
+        if all("lq" in r["summary"] for r in group):
+            cell["lq"] = lq_cell([r["summary"] for r in group])
         out[key] = cell
     return out
+
+
+def lq_cell(summaries):
+    """A ConfoundedLQ-v0 cell: per seed k_hat, k_critic, k_obs, lambda (actor and critic), the returns and their
+    closed forms; the mean (+- s.e.) and the IQM of each, with 95% bootstrap intervals for lambda (rliable); how
+    many seeds ended with a gain that does not stabilise the system (|1 - k_hat| >= 1: learning diverged there);
+    and lambda's median over seeds at each periodic evaluation (to see whether it has converged)."""
+    lq = [s["lq"] for s in summaries]
+    out = {"unstable": sum(abs(1.0 - x["k_hat"] * x["beta"]) >= 1.0 for x in lq)}
+    for key in ("k_hat", "k_critic", "k_obs", "lambda", "lambda_critic"):
+        values = [x[key] for x in lq if x.get(key) is not None]
+        out[key] = {"values": values}
+        if values and all(np.isfinite(values)):
+            mean, se = mean_se(values)
+            out[key] |= {"mean": mean, "se": se}
+            if key.startswith("lambda"):
+                out[key] |= {"ci": list(mean_ci(values)[1:]), "iqm": list(iqm_ci(values))}
+    for case in ("clean", "rho", "minus_rho"):  # medians: one diverged seed's return is astronomically negative
+        out[case] = {k: float(np.nanmedian([x["eval"][case][k] for x in lq])) for k in ("mean", "closed_form")}
+    steps = sorted({p["step"] for s in summaries for p in s["eval"].get("periodic", []) if "lambda" in p})
+    out["periodic"] = [{"step": step, **{key: float(np.median(v)) for key in ("k_hat", "k_critic", "lambda")
+                                         if (v := [p[key] for s in summaries for p in s["eval"]["periodic"]
+                                                   if p["step"] == step and p.get(key) is not None])}}
+                       for step in steps]
+    return out
+
+
+def lq_markdown(table_cells):
+    """The confounding index table of the ConfoundedLQ-v0 cells (the known-answer environment)."""
+    lq_cells = {m: c for (m, e), c in table_cells.items() if "lq" in c}
+    if not lq_cells:
+        return []
+    nan = float("nan")
+
+    def interval(d, key="ci"):
+        if key not in d:
+            return "n/a"
+        point, (lo, hi) = (d["mean"], d["ci"]) if key == "ci" else (d["iqm"][0], d["iqm"][1:])
+        return f"{point:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    lines = ["## ConfoundedLQ-v0: where the bias sits", "",
+             "k_hat: minus the slope of the deterministic action over states in [-1, 1]; k_critic: the same for the "
+             "critic's greedy action argmax_a min(Q1, Q2)(s, a); k_do = 1; k_obs = 1 + c, c the slope of u on s in "
+             "each run's last 5000 training steps. lambda = (k - k_do) / (k_obs - k_do): 0 deconfounded, 1 "
+             "confounded; mean and IQM over seeds, each with a 95% bootstrap interval (rliable). unstable: seeds "
+             "whose final gain does not stabilise the system (|1 - k_hat| >= 1). Returns: the median over seeds, "
+             "the closed form of each seed's gain k_hat (median) in brackets.", "",
+             "| cell | seeds | unstable | steps | k_obs | k_hat | k_critic | lambda, mean [95% CI] | lambda, IQM [95% CI] "
+             "| lambda_critic, IQM [95% CI] | return clean | at rho | at -rho |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m, c in lq_cells.items():
+        q = c["lq"]
+        returns = [f"{q[k]['mean']:.2f} ({q[k]['closed_form']:.2f})" for k in ("clean", "rho", "minus_rho")]
+        gains = [f"{q[k].get('mean', nan):.2f} ± {q[k].get('se', nan):.2f}" for k in ("k_hat", "k_critic")]
+        lines.append(f"| {m} | {len(c['seeds'])} | {q['unstable']} | {fmt_steps(c['steps'])} "
+                     f"| {q['k_obs'].get('mean', nan):.2f} | {' | '.join(gains)} | {interval(q['lambda'])} "
+                     f"| {interval(q['lambda'], 'iqm')} | {interval(q['lambda_critic'], 'iqm')} | {' | '.join(returns)} |")
+    lines += ["", "Convergence: lambda, median over seeds, at the last periodic evaluations.", "",
+              "| cell | 3rd last | 2nd last | last |", "|---|---|---|---|"]
+    for m, c in lq_cells.items():
+        last = c["lq"]["periodic"][-3:]
+        lines.append(f"| {m} | " + " | ".join(f"{p['lambda']:.2f} ({p['step'] // 1000}k)" for p in last) + " |")
+    return lines + [""]
+
+
+def improvement_markdown(table_cells, baseline="sac"):
+    """rliable's probability of improvement P(method > baseline) on each env, clean and confounded evaluation."""
+    lines = []
+    for name in ("clean", "confounded"):
+        rows = []
+        for (m, e), c in table_cells.items():
+            base = table_cells.get((baseline, e))
+            if m == baseline or base is None or len(c["seeds"]) < 2 or len(base["seeds"]) < 2:
+                continue
+            p, lo, hi = improvement(c[name]["scores"], base[name]["scores"])
+            rows.append(f"| {m} | {e} | {p:.2f} [{lo:.2f}, {hi:.2f}] |")
+        if rows:
+            lines += [f"## Probability of improvement over {baseline}, evaluation {name}", "",
+                      "P(X > Y) over seeds (rliable; 0.5: no difference) with a 95% bootstrap interval.", "",
+                      "| method | env | P(method > " + baseline + ") |", "|---|---|---|", *rows, ""]
+    return lines
 
 
 def fmt_steps(steps):
@@ -129,6 +217,8 @@ def markdown(table_cells, folder):
         lines += table(table_cells, methods, envs,
                        lambda c: f"{c[name]['iqm']:.1f} [{c[name]['iqm_ci'][0]:.1f}, {c[name]['iqm_ci'][1]:.1f}]")
         lines.append("")
+    lines += improvement_markdown(table_cells)
+    lines += lq_markdown(table_cells)
     lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",
               "|---|---|---|---|---|"]
     for (m, e), c in table_cells.items():

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import confounding
+import experiment
 from conftest import TINY_FLAGS, read_summary, run_script
 
 
@@ -93,13 +94,13 @@ def test_evaluation_uses_frozen_statistics_and_raw_returns(script):
     def policy(x):  # as in the script
         return agent.actor_mean(agent.normalize(x)).numpy().clip(-2.0, 2.0)
 
-    result = confounding.evaluate(policy, "Pendulum-v1", confounding.Confounder("none"), episodes=1, seed=0)
+    result = experiment.evaluate(policy, "Pendulum-v1", confounding.Confounder("none"), episodes=1, seed=0)
     for k, v in agent.state_dict().items():
         if "rms" in k:
             torch.testing.assert_close(v, before[k])
     # replay the same episode by hand: inputs are (obs - mean) / sqrt(var + 1e-8) clipped, rewards raw
     env = gym.make("Pendulum-v1")
-    obs, _ = env.reset(seed=0 + confounding.EVAL_SEED_OFFSET)
+    obs, _ = env.reset(seed=0 + experiment.EVAL_SEED_OFFSET)
     mean, var = agent.obs_rms.mean.numpy(), agent.obs_rms.var.numpy()
     np.testing.assert_allclose(seen[0].numpy()[0], np.clip((obs - mean) / np.sqrt(var + 1e-8), -10, 10), rtol=1e-5)
     total, done = 0.0, False

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+import checkpoints
 import confounding
+import experiment
 from conftest import last_scalar, read_summary, run_script
 
 OFF_POLICY = ["sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
@@ -80,7 +82,7 @@ def test_evaluate_clips_every_policy_to_the_action_box(kind):
     """Test that evaluate sends the env no action outside its box, whatever the policy returns (PPO's mean action is
     unbounded), so the clean and the confounded evaluation charge the same control cost."""
     Recorder.received.clear()
-    out = confounding.evaluate(lambda x: np.array([[5.0, -3.0]]), "RecorderTest-v0", confounding.Confounder(kind, std=0.1),
+    out = experiment.evaluate(lambda x: np.array([[5.0, -3.0]]), "RecorderTest-v0", confounding.Confounder(kind, std=0.1),
                                episodes=2, seed=0)
     sent = np.array(Recorder.received)
     assert len(sent) == 8 and np.all(np.abs(sent[:, 0]) <= 1.0) and np.all(np.abs(sent[:, 1]) <= 0.5)
@@ -139,7 +141,7 @@ def test_checkpointer_removes_orphaned_temporary_files(tmp_path):
     for n in names:
         (run_dir / n).write_text("x")
     args = SimpleNamespace(checkpoint_frequency=0)
-    ckpt = confounding.Checkpointer(str(run_dir), args, "sac_continuous_action.py")
+    ckpt = checkpoints.Checkpointer(str(run_dir), args, "sac_continuous_action.py")
     assert sorted(os.listdir(run_dir)) == sorted(names[3:])
     assert ckpt.remove_orphans() == []
 
@@ -159,7 +161,7 @@ def test_clean_and_confounded_evaluations_start_from_the_same_states():
     starts = {}
     for kind in ("none", "ar1"):
         seen = []
-        confounding.evaluate(lambda x: seen.append(x.copy()) or np.zeros((1, 1)), "Pendulum-v1",
+        experiment.evaluate(lambda x: seen.append(x.copy()) or np.zeros((1, 1)), "Pendulum-v1",
                              confounding.Confounder(kind, std=0.5, rho=0.5), episodes=3, seed=7)
         starts[kind] = np.concatenate(seen[::200])  # Pendulum's episodes last 200 steps
     np.testing.assert_array_equal(starts["none"], starts["ar1"])

@@ -5,6 +5,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import confounding
+import experiment
 from confounding import ConfoundedLQEnv
 
 
@@ -109,10 +110,10 @@ def test_gains_of_a_known_policy_and_critic():
     envs.reset(seed=0)
     for _ in range(300):
         envs.step(np.zeros((1, 1), np.float32))
-    gains = confounding.lq_gains(lambda x: -1.3 * x, lambda s, a: -((s + a + 0.4 * s) ** 2)[:, 0], envs)
+    gains = experiment.lq_gains(lambda x: -1.3 * x, lambda s, a: -((s + a + 0.4 * s) ** 2)[:, 0], envs)
     assert gains["k_hat"] == pytest.approx(1.3, abs=1e-6)
     assert gains["k_critic"] == pytest.approx(1.4, abs=0.005)  # the action grid's step
     c = envs.envs[0].unwrapped.data_slope
     assert gains["k_obs"] == pytest.approx(1.0 + c) and c > 0  # the data slope of the steps just taken
     assert gains["lambda_critic"] == pytest.approx((gains["k_critic"] - 1.0) / c)
-    assert confounding.lq_gains(lambda x: -x, None, envs)["k_critic"] is None
+    assert experiment.lq_gains(lambda x: -x, None, envs)["k_critic"] is None

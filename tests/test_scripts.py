@@ -1,6 +1,5 @@
 """Every training script as a user runs it: smoke runs that reach every code path, reproducibility, bad input."""
 import math
-from pathlib import Path
 
 import pytest
 

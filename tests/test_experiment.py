@@ -1,0 +1,144 @@
+"""The shared run module: one definition of the flags every script takes, and the progress bar."""
+import dataclasses
+import fcntl
+import importlib
+import os
+import pty
+import struct
+import subprocess
+import sys
+import termios
+import threading
+
+import pytest
+
+import experiment
+from conftest import ROOT, TINY_FLAGS
+
+SCRIPTS = ["sac", "dosac", "td3", "ddpg", "ppo", "rpo", "ace"]
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_script_takes_the_shared_flags_with_the_same_defaults(name):
+    """Test that each script's Args inherits RunArgs without overriding a shared default, and that its --help lists
+    every shared flag (tyro keeps inherited fields as flat --flags)."""
+    args_cls = importlib.import_module(f"{name}_continuous_action").Args
+    assert issubclass(args_cls, experiment.RunArgs)
+    ours = {f.name: f for f in dataclasses.fields(args_cls)}
+    for f in dataclasses.fields(experiment.RunArgs):
+        assert ours[f.name].default == f.default and ours[f.name].type == f.type, f.name
+    proc = subprocess.run([sys.executable, str(ROOT / f"{name}_continuous_action.py"), "--help"], capture_output=True,
+                          text=True, env=dict(os.environ, COLUMNS="200"), timeout=120)
+    assert proc.returncode == 0
+    for f in dataclasses.fields(experiment.RunArgs):
+        assert f"--{f.name.replace('_', '-')}" in proc.stdout, f.name
+
+
+def test_progress_time_left_follows_the_recent_speed():
+    """Test that the time left comes from a smoothed rate of the recent steps: after 100 fast steps (100/s) and 100
+    slow ones (10/s), 800 steps are about 80 s away, not the 44 s the average since the start would say."""
+    progress = experiment.Progress(1000, enabled=True, interval=0)
+    clock = [0.0]
+    progress.bar._time = lambda: clock[0]
+    progress.bar.fp = open(os.devnull, "w")
+    progress.update(0)
+    for step, dt in [(i, 0.01) for i in range(1, 101)] + [(i, 0.1) for i in range(101, 201)]:
+        clock[0] += dt
+        progress.update(step, last_return=-1.0)
+    assert 70 < progress.seconds_left() < 90, progress.seconds_left()
+    progress.close()
+
+
+def run_on_a_terminal(*flags):
+    """Runs a tiny SAC with stderr on a pseudo-terminal; returns what the terminal received."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a terminal's size: 24 x 120
+    chunks = []
+
+    def read():
+        while True:
+            try:
+                data = os.read(master, 4096)
+            except OSError:
+                return
+            if not data:
+                return
+            chunks.append(data)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, str(ROOT / "sac_continuous_action.py"), *TINY_FLAGS["sac_continuous_action.py"],
+                           "--env-id", "Pendulum-v1", "--eval-frequency", "0", "--run-name", "tty", *flags],
+                          stderr=slave, stdout=subprocess.DEVNULL, env=env, timeout=300, cwd=os.environ.get("TMPDIR", "/tmp"))
+    os.close(slave)
+    reader.join(timeout=10)
+    os.close(master)
+    assert proc.returncode == 0
+    return b"".join(chunks).decode(errors="replace")
+
+
+def test_progress_bar_on_a_terminal_and_off_with_no_progress(tmp_path, monkeypatch):
+    """Test that on a terminal the run shows tqdm's bar (steps of the total, steps/s), and --no-progress hides it."""
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    shown = run_on_a_terminal("--no-resume")
+    assert "/500" in shown and "step/s" in shown, shown[-500:]
+    assert "step/s" not in run_on_a_terminal("--no-resume", "--no-progress")
+
+
+def headless_env(tmp_path):
+    """The environment of a headless machine: no display, no MUJOCO_GL of the user's, nothing else in the way."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL",
+                                                            "PYOPENGL_PLATFORM")}
+    return env | {"OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "WANDB_MODE": "offline", "HOME": str(tmp_path)}
+
+
+def run_headless(tmp_path, *flags, env_id="InvertedPendulum-v4"):
+    return subprocess.run([sys.executable, str(ROOT / "sac_continuous_action.py"), *TINY_FLAGS["sac_continuous_action.py"],
+                           "--env-id", env_id, "--eval-frequency", "0", "--run-name", "h", *flags],
+                          cwd=tmp_path, env=headless_env(tmp_path), capture_output=True, text=True, timeout=600)
+
+
+def egl_renders():
+    probe = ("import os; os.environ['MUJOCO_GL'] = 'egl'; import gymnasium as gym; "
+             "e = gym.make('InvertedPendulum-v4', render_mode='rgb_array'); e.reset(seed=0); print(e.render().shape)")
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120).returncode == 0
+
+
+def test_capture_video_on_a_headless_machine(tmp_path):
+    """Test that --capture-video with no display and no MUJOCO_GL renders (EGL is picked before MuJoCo loads) and
+    writes videos/{run_name}/rl-video-episode-*.mp4, and that the v4 model leaves no MUJOCO_LOG.TXT behind."""
+    if not egl_renders():
+        pytest.skip("no EGL here: MuJoCo cannot render headless on this machine")
+    proc = run_headless(tmp_path, "--capture-video")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    videos = list((tmp_path / "videos" / "h").glob("rl-video-episode-*.mp4"))
+    assert videos and all(v.stat().st_size > 1000 for v in videos)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_capture_video_without_moviepy_is_one_line(tmp_path):
+    """Test that --capture-video without the video extra stops before training with one line naming the extra."""
+    (tmp_path / "moviepy.py").write_text("raise ImportError('moviepy is hidden by this test')\n")
+    env = headless_env(tmp_path) | {"PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    proc = subprocess.run([sys.executable, str(ROOT / "sac_continuous_action.py"), "--env-id", "Pendulum-v1",
+                           "--capture-video"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip() == 'error: --capture-video needs moviepy: pip install -e ".[video]"'
+    assert not (tmp_path / "runs").exists()
+
+
+def test_no_mujoco_log_file_in_the_working_folder(tmp_path):
+    """Test that a run on a v4 model whose XML mujoco 4 warns about (HalfCheetah's settotalmass) writes no
+    MUJOCO_LOG.TXT into the working folder."""
+    proc = run_headless(tmp_path, "--total-timesteps", "300", "--learning-starts", "200", env_id="HalfCheetah-v4")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_track_offline_writes_a_wandb_run(tmp_path):
+    """Test that --track with WANDB_MODE=offline trains and leaves an offline run under wandb/."""
+    proc = run_headless(tmp_path, "--track", "--wandb-project-name", "test", env_id="Pendulum-v1")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and any(runs[0].rglob("*.wandb"))
