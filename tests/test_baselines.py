@@ -37,8 +37,8 @@ def walk_envs(limits=(10, 3, 3)):
 @pytest.mark.parametrize("script", ["sac_continuous_action", "dosac_continuous_action", "td3_continuous_action",
                                     "ddpg_continuous_action"])
 def test_off_policy_truncation_stores_true_last_observation(script):
-    """Test that a transition cut by the time limit stores its true last observation (to bootstrap from) while the
-    stored done is the termination flag only; a terminated one stores its last observation too."""
+    """Test that a transition cut by the time limit stores its true last observation (to bootstrap from); a
+    terminated one stores its last observation too."""
     final_observations = importlib.import_module(script).final_observations
     envs = walk_envs()
     obs, _ = envs.reset(seed=0)
@@ -50,8 +50,8 @@ def test_off_policy_truncation_stores_true_last_observation(script):
     np.testing.assert_array_equal(next_obs[:, 0], 0.0)  # SAME_STEP: already the reset observations
     np.testing.assert_array_equal(final_observations(next_obs, infos)[:, 0], 3.0)
     np.testing.assert_array_equal(next_obs[:, 0], 0.0)  # not modified in place
-    # the scripts store dones = terminations: truncated rows keep (1 - done) = 1 in the target, i.e. bootstrap
-    np.testing.assert_array_equal(1 - terminations.astype(np.float32), [0.0, 1.0, 1.0])
+    # that each script stores done = terminations (a truncation bootstraps) is checked on the scripts themselves:
+    # tests/test_correctness.py::test_time_limit_bootstraps_and_termination_does_not
 
 
 @pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])

@@ -166,3 +166,27 @@ def test_clean_and_confounded_evaluations_start_from_the_same_states():
         starts[kind] = np.concatenate(seen[::200])  # Pendulum's episodes last 200 steps
     np.testing.assert_array_equal(starts["none"], starts["ar1"])
     assert len(np.unique(starts["none"][:, 0])) == 3  # and the episodes differ from each other
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action.py", "rpo_continuous_action.py"])
+def test_on_policy_time_limit_bootstraps_unless_told_not_to(script, toy_envs, workdir, monkeypatch):
+    """Test, on PPO and RPO as a user runs them, that the value of a state whose every episode a time limit cuts
+    after one step learns r / (1 - gamma) = 2 r (the script adds gamma V(s_T) to the last reward), and r with
+    --no-bootstrap-truncation (CleanRL's behaviour); r is the normalised reward, the same in both runs."""
+    monkeypatch.syspath_prepend(str(toy_envs))
+    values = {}
+    for flag in ("--bootstrap-truncation", "--no-bootstrap-truncation"):
+        name = f"ppo_bootstrap_{flag}_{script}"
+        run_script(script, "--env-id", "toy_envs:Truncated-v0", "--confounder", "none", "--total-timesteps", "4096",
+                   "--num-steps", "128", "--num-minibatches", "2", "--update-epochs", "4", "--learning-rate", "0.01",
+                   "--gamma", "0.5", "--no-clip-vloss", "--eval-frequency", "0", "--eval-episodes", "1", flag,
+                   "--save-model", "--run-name", name, cwd=workdir, path=[toy_envs])
+        summary = read_summary(workdir, name)
+        module = importlib.import_module(script[:-3])
+        envs = gym.vector.SyncVectorEnv([lambda: gym.make("toy_envs:Truncated-v0")])
+        agent = module.Agent(envs, 0.5) if script.startswith("rpo") else module.Agent(envs)
+        agent.load_state_dict(torch.load(workdir / summary["model_path"]))
+        with torch.no_grad():
+            values[flag] = float(agent.get_value(agent.normalize(np.zeros((1, 1), np.float32))))
+    ratio = values["--bootstrap-truncation"] / values["--no-bootstrap-truncation"]
+    assert ratio == pytest.approx(2.0, rel=0.15), values

@@ -154,15 +154,19 @@ def test_shared_flags_reach_the_summary(workdir):
 
 
 def test_eval_confounder_horizon_override(workdir):
-    """Test that --eval-confounder-horizon sets the ma horizon of the confounded evaluation (DoSAC, PPO share it)."""
+    """Test that --eval-confounder-horizon sets the ma horizon of the confounded evaluation (DoSAC, PPO share it),
+    and that DoSAC's --compile runs (and times its compilation)."""
     for script in ("dosac_continuous_action.py", "ppo_continuous_action.py"):
         name = f"horizon_{script}"
         run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "ma",
                    "--confounder-horizon", "1", "--eval-confounder-horizon", "4", "--eval-frequency", "0",
-                   "--run-name", name, cwd=workdir)
-        ev = read_summary(workdir, name)["eval"]
+                   *(["--compile"] if script.startswith("dosac") else []), "--run-name", name, cwd=workdir)
+        summary = read_summary(workdir, name)
+        ev = summary["eval"]
         assert ev["train_confounder"]["horizon"] == 1 and ev["confounder"]["horizon"] == 4
         assert ev["confounder"]["marginal_std"] == pytest.approx(5**0.5)
+        if script.startswith("dosac"):
+            assert summary["compile_seconds"] > 0
 
 
 def test_late_failure_keeps_weights_and_summary(toy_envs, tmp_path):
