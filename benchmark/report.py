@@ -161,12 +161,18 @@ def lq_markdown(table_cells):
         q = c["lq"]
         returns = [f"{q[k]['mean']:.2f} ({q[k]['closed_form']:.2f})" for k in ("clean", "rho", "minus_rho")]
         gains = [f"{q[k].get('mean', nan):.2f} ± {q[k].get('se', nan):.2f}" for k in ("k_hat", "k_critic")]
+        if abs(q["k_obs"].get("mean", nan) - 1.0) < 0.1:  # k_obs = k_do: nothing to deconfound, lambda undefined
+            lambdas = ["undefined (k_obs = k_do)"] * 3
+        else:
+            lambdas = [interval(q["lambda"]), interval(q["lambda"], "iqm"), interval(q["lambda_critic"], "iqm")]
         lines.append(f"| {m} | {len(c['seeds'])} | {q['unstable']} | {fmt_steps(c['steps'])} "
-                     f"| {q['k_obs'].get('mean', nan):.2f} | {' | '.join(gains)} | {interval(q['lambda'])} "
-                     f"| {interval(q['lambda'], 'iqm')} | {interval(q['lambda_critic'], 'iqm')} | {' | '.join(returns)} |")
+                     f"| {q['k_obs'].get('mean', nan):.2f} | {' | '.join(gains)} | {' | '.join(lambdas)} "
+                     f"| {' | '.join(returns)} |")
     lines += ["", "Convergence: lambda, median over seeds, at the last periodic evaluations.", "",
               "| cell | 3rd last | 2nd last | last |", "|---|---|---|---|"]
     for m, c in lq_cells.items():
+        if abs(c["lq"]["k_obs"].get("mean", nan) - 1.0) < 0.1:
+            continue
         last = c["lq"]["periodic"][-3:]
         lines.append(f"| {m} | " + " | ".join(f"{p['lambda']:.2f} ({p['step'] // 1000}k)" for p in last) + " |")
     return lines + [""]
@@ -202,7 +208,7 @@ def table(table_cells, methods, envs, render):
     return lines
 
 
-def markdown(table_cells, folder):
+def markdown(table_cells, folder, commands=()):
     methods = sorted({m for m, _ in table_cells})
     envs = sorted({e for _, e in table_cells})
     star = lambda c: " *" if len(c["seeds"]) < 2 else ""  # noqa: E731
@@ -210,6 +216,8 @@ def markdown(table_cells, folder):
              "Mean +- standard error over seeds of each run's mean evaluation return (deterministic policy, raw "
              "returns); * marks cells with fewer than 2 seeds. IQM: interquartile mean over seeds with a 95% "
              "bootstrap confidence interval.", ""]
+    if commands:
+        lines[1:1] = ["", "Produced by:", "", "```bash", *commands, "```"]
     for name, title in (("clean", "Evaluation without confounders"), ("confounded", "Evaluation with confounders")):
         lines += [f"## {title}", ""]
         lines += table(table_cells, methods, envs, lambda c: f"{c[name]['mean']:.1f} ± {c[name]['se']:.1f}{star(c)}")
@@ -293,6 +301,28 @@ def plots(runs, out):
     fig.savefig(out / "learning_curves.png", dpi=100)
     plt.close(fig)
     written.append("learning_curves.png")
+    lq_runs = [r for r in runs if "lq" in r["summary"]]
+    if lq_runs:  # the actor's and the critic's gains over training: median over seeds, interquartile band
+        fig, axes = plt.subplots(1, 2, figsize=(13, 5), squeeze=False)
+        for j, key in enumerate(("k_hat", "k_critic")):
+            for m in sorted({r["method"] for r in lq_runs}):
+                group = [r["summary"]["eval"]["periodic"] for r in lq_runs if r["method"] == m]
+                steps = sorted({p["step"] for g in group for p in g if p.get(key) is not None})
+                values = [[p[key] for g in group for p in g if p["step"] == step and p.get(key) is not None]
+                          for step in steps]
+                median = [np.median(v) for v in values]
+                axes[0][j].plot(steps, median, label=f"{m} (n={len(group)})")
+                axes[0][j].fill_between(steps, [np.percentile(v, 25) for v in values],
+                                        [np.percentile(v, 75) for v in values], alpha=0.15)
+            axes[0][j].axhline(1.0, color="k", lw=0.8, label="k_do = 1")
+            axes[0][j].set_ylim(0.0, 2.5)
+            axes[0][j].set_xlabel("environment steps")
+            axes[0][j].set_ylabel(f"{key} (median over seeds, interquartile band)")
+        axes[0][1].legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out / "lq_gains.png", dpi=100)
+        plt.close(fig)
+        written.append("lq_gains.png")
     for key, (field, label) in SWEEPS.items():
         if not any(r["summary"]["eval"].get(key) for r in runs):
             continue
@@ -319,6 +349,8 @@ def main(argv=None):
     p.add_argument("runs", help="a folder holding run folders with summary.json (searched recursively)")
     p.add_argument("--out", default=None, help="where to write (default RUNS/report)")
     p.add_argument("--no-plots", action="store_true", help="tables only (no matplotlib needed)")
+    p.add_argument("--command", action="append", default=[], help="a command that produced the runs, printed at the "
+                   "top of the report (repeatable)")
     args = p.parse_args(argv)
     runs = load_runs(args.runs)
     if not runs:
@@ -327,7 +359,7 @@ def main(argv=None):
     out = Path(args.out or Path(args.runs) / "report")
     out.mkdir(parents=True, exist_ok=True)
     table_cells = cells(runs)
-    (out / "report.md").write_text(markdown(table_cells, args.runs))
+    (out / "report.md").write_text(markdown(table_cells, args.runs, args.command))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
     written = [] if args.no_plots else plots(runs, out)
     print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")
