@@ -71,6 +71,10 @@ def test_on_policy_truncation_adds_discounted_value(script):
     out = bootstrap_truncated(rewards, terminations, truncations, infos, value_fn, gamma=0.5)
     np.testing.assert_allclose(out, [1.0, 1.0 + 0.5 * 30.0, 1.0 + 0.5 * 30.0])
     np.testing.assert_array_equal(rewards, 1.0)  # the input is left as it was
+    # a step in which no episode ends has no "_final_obs" at all (SAME_STEP autoreset): rewards pass unchanged
+    _, rewards, terminations, truncations, infos = envs.step(np.full((3, 1), -1.0, np.float32))
+    assert "_final_obs" not in infos
+    np.testing.assert_array_equal(bootstrap_truncated(rewards, terminations, truncations, infos, value_fn, 0.5), 1.0)
 
 
 def ppo_agent(script, env_id="Pendulum-v1"):

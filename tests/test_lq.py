@@ -104,16 +104,21 @@ def test_make_maps_confounder_flags_onto_the_env():
 
 
 def test_gains_of_a_known_policy_and_critic():
-    """Test that lq_gains reads k_hat off the policy's slope and k_critic off argmax_a Q(s, a) over the state grid:
-    a = -1.3 s and Q = -(s + a + 0.4 s)^2 (greedy a = -1.4 s) give 1.3 and 1.4, and lambda from the data slope."""
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make("ConfoundedLQ-v0", rho=0.8, sigma=0.5)])
+    """Test that lq_gains reads k_hat off the policy's slope and k_critic off argmax_a Q(s, a) over the state grid,
+    with beta = 2: a = -1.3 s and Q = -(s + 2 a + 0.4 s)^2 (greedy a = -0.7 s) give 1.3 and 0.7, k_do = 1 / beta,
+    k_obs = 1 / beta + c with c the data slope, lambda of each gain; and c is nan before any step."""
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("ConfoundedLQ-v0", rho=0.8, sigma=0.5, beta=2.0)])
     envs.reset(seed=0)
+    policy, critic = (lambda x: -1.3 * x), (lambda s, a: -((s + 2.0 * a + 0.4 * s) ** 2)[:, 0])
+    assert np.isnan(experiment.lq_gains(policy, critic, envs)["k_obs"])  # no data yet: no slope
     for _ in range(300):
         envs.step(np.zeros((1, 1), np.float32))
-    gains = experiment.lq_gains(lambda x: -1.3 * x, lambda s, a: -((s + a + 0.4 * s) ** 2)[:, 0], envs)
-    assert gains["k_hat"] == pytest.approx(1.3, abs=1e-6)
-    assert gains["k_critic"] == pytest.approx(1.4, abs=0.005)  # the action grid's step
+    gains = experiment.lq_gains(policy, critic, envs)
     c = envs.envs[0].unwrapped.data_slope
-    assert gains["k_obs"] == pytest.approx(1.0 + c) and c > 0  # the data slope of the steps just taken
-    assert gains["lambda_critic"] == pytest.approx((gains["k_critic"] - 1.0) / c)
-    assert experiment.lq_gains(lambda x: -x, None, envs)["k_critic"] is None
+    assert gains["k_hat"] == pytest.approx(1.3, abs=1e-6)
+    assert gains["k_critic"] == pytest.approx(0.7, abs=0.005)  # the action grid's step
+    assert gains["k_do"] == 0.5 and gains["data_slope"] == pytest.approx(c) and c > 0
+    assert gains["k_obs"] == pytest.approx(0.5 + c)
+    assert gains["lambda"] == pytest.approx((1.3 - 0.5) / c)
+    assert gains["lambda_critic"] == pytest.approx((gains["k_critic"] - 0.5) / c)
+    assert experiment.lq_gains(policy, None, envs)["k_critic"] is None
