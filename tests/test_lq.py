@@ -39,6 +39,17 @@ def test_stationary_reward_table(k, rho, expected):
     assert confounding.lq_stationary_reward(k, rho) == pytest.approx(expected, abs=0.005)
 
 
+@pytest.mark.parametrize("k, rho", [(1.0, 0.8), (1.5, 0.5), (0.7, 0.0)])
+def test_process_noise_adds_its_own_stationary_variance(k, rho):
+    """Test that sigma_w adds exactly sigma_w^2 / (1 - (1 - k)^2) to E[s^2] (w is independent of u), and the
+    policy's own noise sigma_a (beta = 1) the same with sigma_a in its place."""
+    base = confounding.lq_stationary_reward(k, rho)
+    gap = 0.09 / (1.0 - (1.0 - k) ** 2)
+    assert confounding.lq_stationary_reward(k, rho, sigma_w=0.3) == pytest.approx(base - gap)
+    assert confounding.lq_stationary_reward(k, rho, sigma_a=0.3) == pytest.approx(base - gap)
+    assert confounding.lq_stationary_reward(k, rho, sigma_w=0.3, sigma_a=0.4) == pytest.approx(base - 0.25 / 0.09 * gap)
+
+
 @pytest.mark.parametrize("rho, beta", [(0.5, 1.0), (0.8, 1.0), (0.8, 2.0), (-0.5, 1.0)])
 def test_k_obs_deterministic_case(rho, beta):
     """Test that with sigma_w = 0 and a deterministic policy k_obs = (1 + rho) / beta."""
@@ -121,4 +132,5 @@ def test_gains_of_a_known_policy_and_critic():
     assert gains["k_obs"] == pytest.approx(0.5 + c)
     assert gains["lambda"] == pytest.approx((1.3 - 0.5) / c)
     assert gains["lambda_critic"] == pytest.approx((gains["k_critic"] - 0.5) / c)
-    assert experiment.lq_gains(policy, None, envs)["k_critic"] is None
+    without_critic = experiment.lq_gains(policy, None, envs)
+    assert without_critic["k_critic"] is None and without_critic["lambda_critic"] is None
