@@ -25,16 +25,23 @@ EXPERIMENTS = {
     "paper-sensitivity": "trained confounded, evaluated over the noise scales of the paper's Fig. 4",
     "confounded-lq": "ConfoundedLQ-v0 (sigma 0.5): every method and z source at rho 0.8, controls at rho 0, and "
                      "gamma 0.9; its own cells (--algos and --env-ids do not apply; --cells picks some)",
+    "mujoco-memory": "Hopper-v4 under ar1 (rho 0.8; std by --confounder-std after --, default 0.5): SAC, DoSAC paper "
+                     "mode, DoSAC buffer with the executed backdoor action, SAC with --critic-action executed, all at "
+                     "width 256 and equal learning rates, and SAC trained clean; 100k steps",
+    "equal-hp": "Walker2d-v4 under the paper's iid std 1.0, evaluated clean, confounded and over Fig. 4's stds: SAC at "
+                "CleanRL's defaults, SAC at the paper's (512, lr 1e-3), DoSAC at its defaults; 100k steps",
 }
 LQ_ID = "ConfoundedLQ-v0"
 LQ_BUDGET = 12_000
+MUJOCO_BUDGET = 100_000
 LQ_FLAGS = ["--confounder", "ar1", "--confounder-std", "0.5", "--hidden-dim", "64", "--policy-lr", "1e-3",
             "--q-lr", "1e-3", "--learning-starts", "1000", "--eval-frequency", "2000", "--eval-episodes", "10"]
 
 
 def lq_cells():
-    """The confounded-lq experiment's cells: {label: (algo, flags)}; the label is the run's --exp-name, so that the
-    report keeps each one apart. On ConfoundedLQ-v0, iid is rho = 0 (the same process), so rho 0 is the control."""
+    """The confounded-lq experiment's cells: {label: (env_id, algo, flags)}; the label is the run's --exp-name, so
+    that the report keeps each one apart. On ConfoundedLQ-v0, iid is rho = 0 (the same process), so rho 0 is the
+    control."""
     methods = {
         "sac": ("sac", []),
         "dosac": ("dosac", []),  # paper mode: recon_self, K = 0
@@ -54,11 +61,35 @@ def lq_cells():
     for setting, (rho, gamma, names) in settings.items():
         for m in names:
             algo, flags = methods[m]
-            cells[f"{setting}_{m}"] = (algo, [*LQ_FLAGS, "--confounder-rho", rho, "--gamma", gamma, *flags])
+            cells[f"{setting}_{m}"] = (LQ_ID, algo, [*LQ_FLAGS, "--confounder-rho", rho, "--gamma", gamma, *flags])
     return cells
 
 
-CELLS = {"confounded-lq": lq_cells}
+def mujoco_memory_cells():
+    """Hopper-v4 under an AR(1) confounder: only the method differs (width 256, policy lr 3e-4, q lr 1e-3)."""
+    same = ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3"]
+    ar1 = ["--confounder", "ar1", "--confounder-rho", "0.8", "--confounder-std", "0.5"]
+    return {"sac": ("Hopper-v4", "sac", [*same, *ar1]),
+            "dosac": ("Hopper-v4", "dosac", [*same, *ar1]),
+            "dosac_buffer_bdexec": ("Hopper-v4", "dosac", [*same, *ar1, "--z-source", "buffer", "--backdoor-action",
+                                                           "executed"]),
+            "sac_qexec": ("Hopper-v4", "sac", [*same, *ar1, "--critic-action", "executed"]),
+            "sac_trained_clean": ("Hopper-v4", "sac", [*same, "--confounder", "none", "--eval-confounder", "ar1",
+                                                       "--eval-confounder-rho", "0.8", "--eval-confounder-std", "0.5"])}
+
+
+def equal_hp_cells():
+    """Walker2d-v4, the paper's iid std 1.0 and Fig. 4's sweep: is DoSAC's lead its method or its hyper-parameters?"""
+    paper = ["--confounder", "iid", "--confounder-std", "1.0", "--eval-confounder-stds",
+             *map(str, paper_levels("Walker2d-v4"))]
+    return {"sac": ("Walker2d-v4", "sac", paper),
+            "sac_paper_hp": ("Walker2d-v4", "sac", [*paper, "--hidden-dim", "512", "--policy-lr", "1e-3",
+                                                    "--q-lr", "1e-3"]),
+            "dosac": ("Walker2d-v4", "dosac", paper)}
+
+
+CELLS = {"confounded-lq": lq_cells, "mujoco-memory": mujoco_memory_cells, "equal-hp": equal_hp_cells}
+CELL_BUDGETS = {"confounded-lq": LQ_BUDGET, "mujoco-memory": MUJOCO_BUDGET, "equal-hp": MUJOCO_BUDGET}
 
 
 def paper_std(env_id):
@@ -94,15 +125,15 @@ def plan(args):
     seed of an experiment with cells of its own."""
     runs = []
     if args.experiment in CELLS:
-        for label, (algo, flags) in CELLS[args.experiment]().items():
+        for label, (env_id, algo, flags) in CELLS[args.experiment]().items():
             if args.cells and label not in args.cells:
                 continue
             for seed in args.seeds:
-                run_name = f"{args.name}/{LQ_ID}__{label}__{seed}"
-                cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", LQ_ID, "--seed", str(seed), "--exp-name",
-                       label, "--run-name", run_name, "--total-timesteps", str(args.total_timesteps or LQ_BUDGET),
-                       *flags, *args.extra]
-                runs.append((run_name, Path("runs") / args.name / "logs" / f"{LQ_ID}__{label}__{seed}.log", cmd))
+                run_name = f"{args.name}/{env_id}__{label}__{seed}"
+                budget = args.total_timesteps or CELL_BUDGETS[args.experiment]
+                cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed), "--exp-name",
+                       label, "--run-name", run_name, "--total-timesteps", str(budget), *flags, *args.extra]
+                runs.append((run_name, Path("runs") / args.name / "logs" / f"{env_id}__{label}__{seed}.log", cmd))
         return runs
     for env_id in args.env_ids:
         for algo in args.algos:

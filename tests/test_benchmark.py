@@ -190,3 +190,18 @@ def test_confounded_lq_experiment_cells(tmp_path):
     assert picked.stdout.splitlines()[0] == "confounded-lq: 1 runs, 0 already done, 1 to run"
     bad = sweep("--experiment", "confounded-lq", "--cells", "rho9_sac", "--dry-run", cwd=tmp_path)
     assert bad.returncode == 2 and bad.stderr.startswith("error: unknown cell rho9_sac")
+
+
+def test_mujoco_evidence_experiments_plan_their_cells(tmp_path):
+    """Test that mujoco-memory (Hopper, ar1, equal widths and learning rates) and equal-hp (Walker2d, the paper's iid
+    noise and Fig. 4 sweep, SAC at both hyper-parameter sets) plan their cells at 100k steps."""
+    memory = sweep("--experiment", "mujoco-memory", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert memory[0] == "mujoco-memory: 5 runs, 0 already done, 5 to run"
+    assert all("--env-id Hopper-v4" in line and "--total-timesteps 100000" in line and "--hidden-dim 256" in line
+               for line in memory[1:])
+    assert sum("--confounder ar1 --confounder-rho 0.8" in line for line in memory[1:]) == 4
+    assert "--critic-action executed" in next(line for line in memory if "--exp-name sac_qexec " in line)
+    equal = sweep("--experiment", "equal-hp", "--seeds", "1", "2", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert equal[0] == "equal-hp: 6 runs, 0 already done, 6 to run"
+    paper_sac = next(line for line in equal if "--exp-name sac_paper_hp " in line)
+    assert "--hidden-dim 512 --policy-lr 1e-3 --q-lr 1e-3" in paper_sac and "--eval-confounder-stds 0.3" in paper_sac
