@@ -270,6 +270,65 @@ class ReplayBuffer:
                                                                   self.dones, self.rewards)]
 
 
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, weights, data):
+    """One step of both critics on the soft Bellman target with ACE's causality-weighted entropy; data = (obs,
+    actions, next_obs, dones, rewards). Returns the loss terms and Q-values for logging."""
+    b_obs, b_actions, b_next_obs, b_dones, b_rewards = data
+    with torch.no_grad():
+        next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, weights)
+        qf1_next_target = qf1_target(b_next_obs, next_state_actions)
+        qf2_next_target = qf2_target(b_next_obs, next_state_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
+        next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (min_qf_next_target).view(-1)
+
+    qf1_a_values = qf1(b_obs, b_actions).view(-1)
+    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+    qf_loss = qf1_loss + qf2_loss
+
+    # optimize the model
+    q_optimizer.zero_grad()
+    qf_loss.backward()
+    q_optimizer.step()
+    return qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values
+
+
+def update_actor(actor, qf1, qf2, actor_optimizer, alpha, weights, b_obs, tune=None):
+    """One actor step on E[alpha sum_d w_d log pi_d - min Q]; then, with tune = (log_alpha, a_optimizer,
+    target_entropy), one alpha step on a fresh draw after the actor step (CleanRL's order). Returns actor_loss,
+    alpha_loss and the new alpha."""
+    pi, log_pi, _ = actor.get_action(b_obs, weights)
+    qf1_pi = qf1(b_obs, pi)
+    qf2_pi = qf2(b_obs, pi)
+    min_qf_pi = torch.min(qf1_pi, qf2_pi)
+    actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
+
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+
+    alpha_loss = None
+    if tune is not None:
+        log_alpha, a_optimizer, target_entropy = tune
+        with torch.no_grad():
+            _, log_pi, _ = actor.get_action(b_obs, weights)
+        alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
+
+        a_optimizer.zero_grad()
+        alpha_loss.backward()
+        a_optimizer.step()
+        alpha = log_alpha.exp().item()
+    return actor_loss, alpha_loss, alpha
+
+
+def update_targets(pairs, tau):
+    """Polyak averaging, CleanRL's per-tensor loop: target <- tau param + (1 - tau) target, for each (net, target)."""
+    for net, target in pairs:
+        for param, target_param in zip(net.parameters(), target.parameters()):
+            target_param.data.copy_(tau * param.data + (1 - tau) * target_param.data)
+
+
 def final_observations(next_obs, infos):
     """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
     real_next_obs = next_obs.copy()
@@ -418,52 +477,18 @@ if __name__ == "__main__":
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
             n_updates += 1
-            b_obs, b_actions, b_next_obs, b_dones, b_rewards = rb.sample(args.batch_size)
-            with torch.no_grad():
-                next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, weights)
-                qf1_next_target = qf1_target(b_next_obs, next_state_actions)
-                qf2_next_target = qf2_target(b_next_obs, next_state_actions)
-                min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
-                next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * args.gamma * (min_qf_next_target).view(-1)
-
-            qf1_a_values = qf1(b_obs, b_actions).view(-1)
-            qf2_a_values = qf2(b_obs, b_actions).view(-1)
-            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-            qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-            qf_loss = qf1_loss + qf2_loss
-
-            # optimize the model
-            q_optimizer.zero_grad()
-            qf_loss.backward()
-            q_optimizer.step()
+            data = rb.sample(args.batch_size)
+            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
+                actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, weights, data)
 
             if iteration % args.policy_frequency == 0:  # ACE: one actor and alpha update every policy_frequency
-                pi, log_pi, _ = actor.get_action(b_obs, weights)
-                qf1_pi = qf1(b_obs, pi)
-                qf2_pi = qf2(b_obs, pi)
-                min_qf_pi = torch.min(qf1_pi, qf2_pi)
-                actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
-
-                actor_optimizer.zero_grad()
-                actor_loss.backward()
-                actor_optimizer.step()
-
-                if args.autotune:
-                    with torch.no_grad():
-                        _, log_pi, _ = actor.get_action(b_obs, weights)
-                    alpha_loss = (-log_alpha.exp() * (log_pi + target_entropy)).mean()
-
-                    a_optimizer.zero_grad()
-                    alpha_loss.backward()
-                    a_optimizer.step()
-                    alpha = log_alpha.exp().item()
+                actor_loss, alpha_loss, alpha = update_actor(
+                    actor, qf1, qf2, actor_optimizer, alpha, weights, data[0],
+                    tune=(log_alpha, a_optimizer, target_entropy) if args.autotune else None)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:
-                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                for param, target_param in zip(qf2.parameters(), qf2_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                update_targets(((qf1, qf1_target), (qf2, qf2_target)), args.tau)
 
             # ACE: dormancy-guided soft reset of policy, critics and target critics; optimizer state cleared
             if n_updates % args.reset_interval == 0 or iteration % 100 == 0:

@@ -154,6 +154,41 @@ def add_exploration_noise(actions, scale):
     return actions + torch.randn_like(actions) * scale
 
 
+def update_critic(target_actor, qf1, qf1_target, q_optimizer, gamma, data):
+    """One critic step on the target r + gamma (1 - done) Q'(s', mu'(s')) (Lillicrap et al. 2016, Alg. 1); data =
+    (obs, actions, next_obs, dones, rewards)."""
+    b_obs, b_actions, b_next_obs, b_dones, b_rewards = data
+    with torch.no_grad():
+        next_state_actions = target_actor(b_next_obs)
+        qf1_next_target = qf1_target(b_next_obs, next_state_actions)
+        next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (qf1_next_target).view(-1)
+
+    qf1_a_values = qf1(b_obs, b_actions).view(-1)
+    qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+
+    # optimize the model
+    q_optimizer.zero_grad()
+    qf1_loss.backward()
+    q_optimizer.step()
+    return qf1_loss, qf1_a_values
+
+
+def update_actor(actor, qf1, actor_optimizer, b_obs):
+    """One deterministic policy-gradient step on -Q(s, mu(s))."""
+    actor_loss = -qf1(b_obs, actor(b_obs)).mean()
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+    return actor_loss
+
+
+def update_targets(pairs, tau):
+    """Polyak averaging, CleanRL's per-tensor loop: target <- tau param + (1 - tau) target, for each (net, target)."""
+    for net, target in pairs:
+        for param, target_param in zip(net.parameters(), target.parameters()):
+            target_param.data.copy_(tau * param.data + (1 - tau) * target_param.data)
+
+
 def final_observations(next_obs, infos):
     """next_obs with each ending env's true last observation, which SAME_STEP autoreset puts in infos["final_obs"]."""
     real_next_obs = next_obs.copy()
@@ -269,31 +304,13 @@ if __name__ == "__main__":
         # ALGO LOGIC: training.
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
-            b_obs, b_actions, b_next_obs, b_dones, b_rewards = rb.sample(args.batch_size)
-            with torch.no_grad():
-                next_state_actions = target_actor(b_next_obs)
-                qf1_next_target = qf1_target(b_next_obs, next_state_actions)
-                next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * args.gamma * (qf1_next_target).view(-1)
-
-            qf1_a_values = qf1(b_obs, b_actions).view(-1)
-            qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-
-            # optimize the model
-            q_optimizer.zero_grad()
-            qf1_loss.backward()
-            q_optimizer.step()
+            data = rb.sample(args.batch_size)
+            qf1_loss, qf1_a_values = update_critic(target_actor, qf1, qf1_target, q_optimizer, args.gamma, data)
 
             if iteration % args.policy_frequency == 0:
-                actor_loss = -qf1(b_obs, actor(b_obs)).mean()
-                actor_optimizer.zero_grad()
-                actor_loss.backward()
-                actor_optimizer.step()
-
-                # update the target network
-                for param, target_param in zip(actor.parameters(), target_actor.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
-                for param, target_param in zip(qf1.parameters(), qf1_target.parameters()):
-                    target_param.data.copy_(args.tau * param.data + (1 - args.tau) * target_param.data)
+                actor_loss = update_actor(actor, qf1, actor_optimizer, data[0])
+                # update the target networks
+                update_targets(((actor, target_actor), (qf1, qf1_target)), args.tau)
 
             if iteration % 100 == 0:
                 writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)

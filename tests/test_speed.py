@@ -1,5 +1,6 @@
 """The optimised updates of SAC and DoSAC (closed-form log-density, in-place ReLU, fused Adam, frozen critics in
 the actor step, one fused Polyak step, optional torch.compile) against a straightforward reference on a fixed batch."""
+import importlib
 import math
 import os
 import shutil
@@ -218,3 +219,127 @@ def test_compiled_losses_match_eager():
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(compiled_actor(actor, qf1, qf2, alpha, obs, eps)[0],
                                sac.actor_loss_fn(actor, qf1, qf2, alpha, obs, eps)[0], rtol=1e-5, atol=1e-5)
+
+
+def ref_mu(actor, x):
+    """TD3's and DDPG's deterministic actor, out of place, from the module's own weights."""
+    return torch.tanh(F.linear(ref_mlp(actor, x), actor.fc_mu.weight, actor.fc_mu.bias)) * actor.action_scale \
+        + actor.action_bias
+
+
+def polyak(pairs, tau):
+    for net, target in pairs:
+        for p, t in zip(net.parameters(), target.parameters()):
+            t.data.mul_(1 - tau).add_(p.data, alpha=tau)
+
+
+def plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, noise, gamma=0.99, tau=0.005):
+    """TD3 (two critics, smoothed target) or DDPG (one critic, noise None) written out plainly from the papers."""
+    obs, act, next_obs, dones, rewards = data
+    with torch.no_grad():
+        next_a = ref_mu(actor_t, next_obs)
+        if noise is not None:  # target-policy smoothing: clip(N, -0.5, 0.5) in the actor's units, then the box
+            next_a = torch.maximum(torch.minimum(next_a + noise.clamp(-0.5, 0.5) * actor_t.action_scale,
+                                                 torch.tensor(2.0)), torch.tensor(-2.0))
+        q_next = torch.stack([ref_q(t, next_obs, next_a) for t in qf_ts]).min(0).values
+        y = rewards.flatten() + (1 - dones.flatten()) * gamma * q_next.view(-1)
+    loss = sum(((ref_q(q, obs, act).view(-1) - y) ** 2).mean() for q in qfs)
+    q_opt.zero_grad()
+    loss.backward()
+    q_opt.step()
+    actor_loss = -ref_q(qfs[0], obs, ref_mu(actor, obs)).mean()
+    a_opt.zero_grad()
+    actor_loss.backward()
+    a_opt.step()
+    polyak([(actor, actor_t), *zip(qfs, qf_ts)], tau)
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+def test_deterministic_update_functions_match_plain_update(algo):
+    """Test that TD3's and DDPG's own update_critic(s), update_actor and update_targets leave the parameters of a
+    plain update written from the papers after three steps (TD3: clipped double Q, the smoothing noise clipped and
+    the target action clamped to the box, the actor on Q1 only; DDPG: one critic, no smoothing)."""
+    module = importlib.import_module(f"{algo}_continuous_action")
+    twin = algo == "td3"
+    results = []
+    for ours in (True, False):
+        torch.manual_seed(0)
+        actor, actor_t = module.Actor(ENV), module.Actor(ENV)
+        qfs, qf_ts = [module.QNetwork(ENV) for _ in range(1 + twin)], [module.QNetwork(ENV) for _ in range(1 + twin)]
+        q_opt = torch.optim.Adam([p for q in qfs for p in q.parameters()], lr=1e-3)
+        a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3)
+        for step in range(3):
+            data = batch(step)
+            noise = torch.randn(B, ACT, generator=torch.Generator().manual_seed(100 + step)) if twin else None
+            if not ours:
+                plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, noise)
+                continue
+            if twin:
+                module.update_critics(actor_t, *qfs, *qf_ts, q_opt, 0.99, data, noise, 0.5, torch.tensor(-2.0),
+                                      torch.tensor(2.0))
+            else:
+                module.update_critic(actor_t, *qfs, *qf_ts, q_opt, 0.99, data)
+            module.update_actor(actor, qfs[0], a_opt, data[0])
+            module.update_targets([(actor, actor_t), *zip(qfs, qf_ts)], 0.005)
+        results.append([p.detach().clone() for net in (actor, actor_t, *qfs, *qf_ts) for p in net.parameters()])
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_ace_update_functions_match_plain_update():
+    """Test that ACE's update_critics, update_actor (alpha on a fresh draw after the actor step, CleanRL's order) and
+    update_targets leave the parameters and alpha of a plain update with the causality-weighted log-density
+    sum_d w_d log pi_d after three steps; the draws come from the global generator, seeded alike for both."""
+    ace = importlib.import_module("ace_continuous_action")
+    weights = torch.tensor([1.5, 0.5])
+
+    def weighted_action(actor, x):
+        mean, log_std = actor(x)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        x_t = mean + log_std.exp() * torch.randn_like(mean)
+        y_t = torch.tanh(x_t)
+        lp = normal.log_prob(x_t) - torch.log(actor.action_scale * (1 - y_t ** 2) + 1e-6)
+        return y_t * actor.action_scale + actor.action_bias, (lp * weights).sum(1, keepdim=True)
+
+    results = []
+    for ours in (True, False):
+        torch.manual_seed(0)
+        actor = ace.Actor(ENV, 32)
+        qf1, qf2, qf1_t, qf2_t = [ace.SoftQNetwork(ENV, 32) for _ in range(4)]
+        q_opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=1e-3)
+        a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3)
+        log_alpha = torch.zeros(1, requires_grad=True)
+        al_opt = torch.optim.Adam([log_alpha], lr=1e-2)
+        alpha = 1.0
+        for step in range(3):
+            data = batch(step)
+            obs, act, next_obs, dones, rewards = data
+            torch.manual_seed(100 + step)
+            if ours:
+                ace.update_critics(actor, qf1, qf2, qf1_t, qf2_t, q_opt, alpha, 0.99, weights, data)
+                _, _, alpha = ace.update_actor(actor, qf1, qf2, a_opt, alpha, weights, obs, tune=(log_alpha, al_opt, -ACT))
+                ace.update_targets([(qf1, qf1_t), (qf2, qf2_t)], 0.005)
+                continue
+            with torch.no_grad():
+                next_a, next_lp = weighted_action(actor, next_obs)
+                y = rewards.flatten() + (1 - dones.flatten()) * 0.99 * (
+                    torch.min(qf1_t(next_obs, next_a), qf2_t(next_obs, next_a)) - alpha * next_lp).view(-1)
+            loss = ((qf1(obs, act).view(-1) - y) ** 2).mean() + ((qf2(obs, act).view(-1) - y) ** 2).mean()
+            q_opt.zero_grad()
+            loss.backward()
+            q_opt.step()
+            pi, lp = weighted_action(actor, obs)
+            a_opt.zero_grad()
+            (alpha * lp - torch.min(qf1(obs, pi), qf2(obs, pi))).mean().backward()
+            a_opt.step()
+            with torch.no_grad():
+                _, lp = weighted_action(actor, obs)
+            al_opt.zero_grad()
+            (-log_alpha.exp() * (lp - ACT)).mean().backward()
+            al_opt.step()
+            alpha = log_alpha.exp().item()
+            polyak([(qf1, qf1_t), (qf2, qf2_t)], 0.005)
+        results.append([torch.tensor(alpha)] + [p.detach().clone() for net in (actor, qf1, qf2, qf1_t, qf2_t)
+                                                for p in net.parameters()])
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
