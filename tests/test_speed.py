@@ -233,14 +233,17 @@ def polyak(pairs, tau):
             t.data.mul_(1 - tau).add_(p.data, alpha=tau)
 
 
+BOUND = 0.5  # the bounds given to TD3's target clamp: tighter than the box, so that the clamp acts
+
+
 def plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, noise, gamma=0.99, tau=0.005):
     """TD3 (two critics, smoothed target) or DDPG (one critic, noise None) written out plainly from the papers."""
     obs, act, next_obs, dones, rewards = data
     with torch.no_grad():
         next_a = ref_mu(actor_t, next_obs)
-        if noise is not None:  # target-policy smoothing: clip(N, -0.5, 0.5) in the actor's units, then the box
+        if noise is not None:  # target-policy smoothing: clip(N, -0.5, 0.5) in the actor's units, then the bounds
             next_a = torch.maximum(torch.minimum(next_a + noise.clamp(-0.5, 0.5) * actor_t.action_scale,
-                                                 torch.tensor(2.0)), torch.tensor(-2.0))
+                                                 torch.tensor(BOUND)), torch.tensor(-BOUND))
         q_next = torch.stack([ref_q(t, next_obs, next_a) for t in qf_ts]).min(0).values
         y = rewards.flatten() + (1 - dones.flatten()) * gamma * q_next.view(-1)
     loss = sum(((ref_q(q, obs, act).view(-1) - y) ** 2).mean() for q in qfs)
@@ -275,8 +278,8 @@ def test_deterministic_update_functions_match_plain_update(algo):
                 plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, noise)
                 continue
             if twin:
-                module.update_critics(actor_t, *qfs, *qf_ts, q_opt, 0.99, data, noise, 0.5, torch.tensor(-2.0),
-                                      torch.tensor(2.0))
+                module.update_critics(actor_t, *qfs, *qf_ts, q_opt, 0.99, data, noise, 0.5, torch.tensor(-BOUND),
+                                      torch.tensor(BOUND))
             else:
                 module.update_critic(actor_t, *qfs, *qf_ts, q_opt, 0.99, data)
             module.update_actor(actor, qfs[0], a_opt, data[0])
