@@ -121,14 +121,13 @@ def experiment_flags(experiment, env_id, total_timesteps):
 
 
 def plan(args):
-    """The runs of the sweep: (run_name, log path, command) for each algorithm x env x seed, or for each cell x
-    seed of an experiment with cells of its own."""
+    """The runs of the sweep: (run_name, log path, command) for each algorithm x env x seed, or for each seed x
+    cell of an experiment with cells of its own."""
     runs = []
-    if args.experiment in CELLS:
-        for label, (env_id, algo, flags) in CELLS[args.experiment]().items():
-            if args.cells and label not in args.cells:
-                continue
-            for seed in args.seeds:
+    if args.experiment in CELLS:  # seed-major: a sweep stopped early has whole seeds of every cell
+        cells = [(label, cell) for label, cell in CELLS[args.experiment]().items() if not args.cells or label in args.cells]
+        for seed in args.seeds:
+            for label, (env_id, algo, flags) in cells:
                 run_name = f"{args.name}/{env_id}__{label}__{seed}"
                 budget = args.total_timesteps or CELL_BUDGETS[args.experiment]
                 cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed), "--exp-name",
