@@ -35,7 +35,7 @@ import experiment
 
 
 @dataclass
-class Args(experiment.RunArgs):
+class Args(experiment.RunArgs, experiment.PrecisionArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
 
@@ -126,7 +126,9 @@ class SoftQNetwork(nn.Module):
         self.fc_out = nn.Linear(hidden_dim, 1)
 
     def forward(self, x, a):
-        return self.fc_out(self.trunk(torch.cat([x, a], 1)))
+        x = self.trunk(torch.cat([x, a], 1))
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            return self.fc_out(x.float())
 
 
 LOG_STD_MAX = 2
@@ -146,8 +148,10 @@ class Actor(nn.Module):
 
     def forward(self, x):
         x = self.trunk(x)
-        mean = self.fc_mean(x)
-        log_std = self.fc_logstd(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the heads and log-density stay fp32
+            x = x.float()
+            mean = self.fc_mean(x)
+            log_std = self.fc_logstd(x)
         log_std = torch.tanh(log_std)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
         return mean, log_std
@@ -270,19 +274,21 @@ class ReplayBuffer:
                                                                   self.dones, self.rewards)]
 
 
-def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, weights, data):
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, weights, data, bf16=False):
     """One step of both critics on the soft Bellman target with ACE's causality-weighted entropy; data = (obs,
-    actions, next_obs, dones, rewards). Returns the loss terms and Q-values for logging."""
+    actions, next_obs, dones, rewards). bf16: the hidden layers in bf16 under autocast (fp32 weights, heads, targets,
+    losses and log-densities). Returns the loss terms and Q-values for logging."""
     b_obs, b_actions, b_next_obs, b_dones, b_rewards = data
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):
         next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, weights)
         qf1_next_target = qf1_target(b_next_obs, next_state_actions)
         qf2_next_target = qf2_target(b_next_obs, next_state_actions)
         min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
         next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (min_qf_next_target).view(-1)
 
-    qf1_a_values = qf1(b_obs, b_actions).view(-1)
-    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    with torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
+        qf1_a_values = qf1(b_obs, b_actions).view(-1)
+        qf2_a_values = qf2(b_obs, b_actions).view(-1)
     qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
     qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
     qf_loss = qf1_loss + qf2_loss
@@ -294,13 +300,14 @@ def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, 
     return qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values
 
 
-def update_actor(actor, qf1, qf2, actor_optimizer, alpha, weights, b_obs, tune=None):
+def update_actor(actor, qf1, qf2, actor_optimizer, alpha, weights, b_obs, tune=None, bf16=False):
     """One actor step on E[alpha sum_d w_d log pi_d - min Q]; then, with tune = (log_alpha, a_optimizer,
     target_entropy), one alpha step on a fresh draw after the actor step (CleanRL's order). Returns actor_loss,
-    alpha_loss and the new alpha."""
-    pi, log_pi, _ = actor.get_action(b_obs, weights)
-    qf1_pi = qf1(b_obs, pi)
-    qf2_pi = qf2(b_obs, pi)
+    alpha_loss and the new alpha. bf16: as in update_critics."""
+    with torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):
+        pi, log_pi, _ = actor.get_action(b_obs, weights)
+        qf1_pi = qf1(b_obs, pi)
+        qf2_pi = qf2(b_obs, pi)
     min_qf_pi = torch.min(qf1_pi, qf2_pi)
     actor_loss = ((alpha * log_pi) - min_qf_pi).mean()
 
@@ -373,6 +380,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
 
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    bf16 = args.precision == "bf16"  # bf16 matmuls in the updates (experiment.PrecisionArgs)
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
@@ -479,12 +487,12 @@ if __name__ == "__main__":
             n_updates += 1
             data = rb.sample(args.batch_size)
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
-                actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, weights, data)
+                actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, weights, data, bf16)
 
             if iteration % args.policy_frequency == 0:  # ACE: one actor and alpha update every policy_frequency
                 actor_loss, alpha_loss, alpha = update_actor(
                     actor, qf1, qf2, actor_optimizer, alpha, weights, data[0],
-                    tune=(log_alpha, a_optimizer, target_entropy) if args.autotune else None)
+                    tune=(log_alpha, a_optimizer, target_entropy) if args.autotune else None, bf16=bf16)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:

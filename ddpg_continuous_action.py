@@ -30,7 +30,7 @@ import experiment
 
 
 @dataclass
-class Args(experiment.RunArgs):
+class Args(experiment.RunArgs, experiment.PrecisionArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
 
@@ -90,7 +90,8 @@ class QNetwork(nn.Module):
         x = torch.cat([x, a], 1)
         x = F.relu(self.fc1(x))
         x = F.relu(self.fc2(x))
-        x = self.fc3(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            x = self.fc3(x.float())
         return x
 
 
@@ -108,7 +109,8 @@ class Actor(nn.Module):
     def forward(self, x):
         x = F.relu(self.fc1(x))
         x = F.relu(self.fc2(x))
-        x = torch.tanh(self.fc_mu(x))
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            x = torch.tanh(self.fc_mu(x.float()))
         return x * self.action_scale + self.action_bias
 
 
@@ -154,16 +156,18 @@ def add_exploration_noise(actions, scale):
     return actions + torch.randn_like(actions) * scale
 
 
-def update_critic(target_actor, qf1, qf1_target, q_optimizer, gamma, data):
+def update_critic(target_actor, qf1, qf1_target, q_optimizer, gamma, data, bf16=False):
     """One critic step on the target r + gamma (1 - done) Q'(s', mu'(s')) (Lillicrap et al. 2016, Alg. 1); data =
-    (obs, actions, next_obs, dones, rewards)."""
+    (obs, actions, next_obs, dones, rewards). bf16: the hidden layers in bf16 under autocast (fp32 weights, output
+    layers, targets and losses)."""
     b_obs, b_actions, b_next_obs, b_dones, b_rewards = data
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):
         next_state_actions = target_actor(b_next_obs)
         qf1_next_target = qf1_target(b_next_obs, next_state_actions)
         next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (qf1_next_target).view(-1)
 
-    qf1_a_values = qf1(b_obs, b_actions).view(-1)
+    with torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
+        qf1_a_values = qf1(b_obs, b_actions).view(-1)
     qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
 
     # optimize the model
@@ -173,9 +177,10 @@ def update_critic(target_actor, qf1, qf1_target, q_optimizer, gamma, data):
     return qf1_loss, qf1_a_values
 
 
-def update_actor(actor, qf1, actor_optimizer, b_obs):
-    """One deterministic policy-gradient step on -Q(s, mu(s))."""
-    actor_loss = -qf1(b_obs, actor(b_obs)).mean()
+def update_actor(actor, qf1, actor_optimizer, b_obs, bf16=False):
+    """One deterministic policy-gradient step on -Q(s, mu(s)); bf16 as above."""
+    with torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):
+        actor_loss = -qf1(b_obs, actor(b_obs)).mean()
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
@@ -224,6 +229,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
 
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    bf16 = args.precision == "bf16"  # bf16 matmuls in the updates (experiment.PrecisionArgs)
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
@@ -305,10 +311,10 @@ if __name__ == "__main__":
         if global_step >= args.learning_starts:
             learning_start_time = learning_start_time or (time.time(), global_step)
             data = rb.sample(args.batch_size)
-            qf1_loss, qf1_a_values = update_critic(target_actor, qf1, qf1_target, q_optimizer, args.gamma, data)
+            qf1_loss, qf1_a_values = update_critic(target_actor, qf1, qf1_target, q_optimizer, args.gamma, data, bf16)
 
             if iteration % args.policy_frequency == 0:
-                actor_loss = update_actor(actor, qf1, actor_optimizer, data[0])
+                actor_loss = update_actor(actor, qf1, actor_optimizer, data[0], bf16)
                 # update the target networks
                 update_targets(((actor, target_actor), (qf1, qf1_target)), args.tau)
 

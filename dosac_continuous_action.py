@@ -33,7 +33,7 @@ import experiment
 
 
 @dataclass
-class Args(experiment.RunArgs):
+class Args(experiment.RunArgs, experiment.PrecisionArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
     compile: bool = False
@@ -118,7 +118,8 @@ class SoftQNetwork(nn.Module):  # Q_psi(s, a), as in SAC
         x = torch.cat([x, a], 1)
         x = F.relu(self.fc1(x), inplace=True)  # in place: a Linear's backward does not need its output
         x = F.relu(self.fc2(x), inplace=True)
-        x = self.fc3(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            x = self.fc3(x.float())
         return x
 
 
@@ -144,8 +145,10 @@ class Reconstructor(nn.Module):
     def forward(self, x):
         x = F.relu(self.fc1(x), inplace=True)
         x = F.relu(self.fc2(x), inplace=True)
-        log_std = torch.tanh(self.fc_logstd(x))
-        return self.fc_mean(x), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the heads and the NLL stay fp32
+            x = x.float()
+            log_std = torch.tanh(self.fc_logstd(x))
+            return self.fc_mean(x), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
 
     def sample(self, x, generator=None):
         mean, log_std = self(x)
@@ -182,8 +185,10 @@ class InterventionalActor(nn.Module):
         x = torch.cat([x, z], -1)
         x = F.relu(self.fc1(x), inplace=True)
         x = F.relu(self.fc2(x), inplace=True)
-        mean = self.fc_mean(x)
-        log_std = self.fc_logstd(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the heads and log-density stay fp32
+            x = x.float()
+            mean = self.fc_mean(x)
+            log_std = self.fc_logstd(x)
         log_std = torch.tanh(log_std)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
         return mean, log_std
@@ -332,25 +337,28 @@ def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z):
     return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
 
 
-def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, z_next):
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, z_next, bf16=False):
     """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
-    data = (obs, actions, next_obs, dones, rewards). Returns the loss terms and Q-values for logging."""
-    out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, z_next)
+    data = (obs, actions, next_obs, dones, rewards). bf16: the loss's hidden layers in bf16 under autocast (fp32
+    weights, heads, losses and targets; each weight cast once per step). Returns the loss terms and Q-values."""
+    with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
+        out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, z_next)
     q_optimizer.zero_grad()
     out[0].backward()
     q_optimizer.step()
     return out
 
 
-def update_actor(actor, qf1, qf2, actor_optimizer, alpha, b_obs, eps, z, tune=None):
+def update_actor(actor, qf1, qf2, actor_optimizer, alpha, b_obs, eps, z, tune=None, bf16=False):
     """One actor step (LeanRL's update_pol) with the critics frozen (the loss needs dQ/da only, not the critics'
     weight gradients); then, with tune = (log_alpha, a_optimizer, target_entropy), one alpha step on this actor
     step's log pi (SB3's order; CleanRL draws it again after the step). Returns actor_loss, log_pi, alpha_loss and
-    the new alpha."""
+    the new alpha. bf16: as in update_critics."""
     q_params = [*qf1.parameters(), *qf2.parameters()]
     for p in q_params:
         p.requires_grad_(False)
-    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z)
+    with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):
+        actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z)
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
@@ -373,9 +381,11 @@ def update_targets(q_target_params, q_params, tau):
         torch._foreach_lerp_(q_target_params, q_params, tau)
 
 
-def update_reconstructor(reconstructor, recon_optimizer, b_obs, b_past, b_has_prev):
-    """One step of the Backdoor Reconstructor on the masked NLL of the real past, with its own optimizer."""
-    reconstructor_nll = reconstructor.nll(b_obs, b_past, b_has_prev.view(-1))
+def update_reconstructor(reconstructor, recon_optimizer, b_obs, b_past, b_has_prev, bf16=False):
+    """One step of the Backdoor Reconstructor on the masked NLL of the real past, with its own optimizer; bf16: its
+    hidden layers in bf16 (heads and NLL fp32)."""
+    with torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):
+        reconstructor_nll = reconstructor.nll(b_obs, b_past, b_has_prev.view(-1))
     recon_optimizer.zero_grad()
     reconstructor_nll.backward()
     recon_optimizer.step()
@@ -418,6 +428,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
 
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    bf16 = args.precision == "bf16"  # bf16 matmuls in the updates (experiment.PrecisionArgs)
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
@@ -532,11 +543,11 @@ if __name__ == "__main__":
             data = rb.sample(args.batch_size)
             b_obs, b_next_obs, (b_prev_obs, b_prev_actions, b_has_prev) = data[0], data[2], data[5:]
             reconstructor_nll = update_reconstructor(reconstructor, recon_optimizer, b_obs,
-                                                     torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev)
+                                                     torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev, bf16)
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data[:5],
                 torch.randn(args.batch_size, act_dim, device=device),
-                sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1))
+                sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1), bf16)
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(
@@ -545,7 +556,7 @@ if __name__ == "__main__":
                     actor_loss, log_pi, alpha_loss, alpha = update_actor(
                         actor, qf1, qf2, actor_optimizer, alpha, b_obs, torch.randn(args.batch_size, act_dim, device=device),
                         sample_z(args.z_source, reconstructor, rb, b_obs, K + 1),
-                        (log_alpha, a_optimizer, target_entropy) if args.autotune else None)
+                        (log_alpha, a_optimizer, target_entropy) if args.autotune else None, bf16)
                     causal_entropy = -log_pi.mean()
 
             # update the target networks

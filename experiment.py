@@ -49,6 +49,17 @@ __all__ = [
 
 
 @dataclasses.dataclass
+class PrecisionArgs:
+    """The flag of the scripts whose update is matmul-bound (SAC, DoSAC, TD3, DDPG, ACE): ``Args(RunArgs,
+    PrecisionArgs)``."""
+
+    precision: str = "fp32"
+    """fp32, or bf16: the networks' hidden layers in bf16 under autocast in the updates (fp32 master weights,
+    optimizer state, targets, output layers, losses, log-densities and alpha; action selection and evaluation fp32).
+    Pays where bf16 matrix units exist (this CPU's AMX; CUDA from Ampere on): README, Speed"""
+
+
+@dataclasses.dataclass
 class RunArgs:
     """The flags every script shares; a script's ``Args(RunArgs)`` adds ``exp_name``, the task and its algorithm's."""
 
@@ -195,6 +206,8 @@ def _check_args(args) -> None:
     for name in ("total_timesteps", "num_envs", "eval_episodes"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if getattr(args, "precision", "fp32") not in ("fp32", "bf16"):
+        raise UsageError(f"--precision must be one of fp32, bf16, got {args.precision!r}")
     if getattr(args, "critic_action", "nominal") not in ("nominal", "executed"):
         raise UsageError(f"--critic-action must be one of nominal, executed, got {args.critic_action!r}")
     if args.eval_frequency < 0:
@@ -363,11 +376,27 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
     return out
 
 
+def bf16_matrix_units() -> dict:
+    """What bf16 matmuls run on here: the CPU's AMX / AVX-512 BF16 flags (Linux /proc/cpuinfo) and, when a GPU is
+    visible, whether it has bf16 tensor cores (compute capability 8.0, Ampere, or newer)."""
+    import torch
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        flags = []
+    out = {"cpu_amx_bf16": "amx_bf16" in flags, "cpu_avx512_bf16": "avx512_bf16" in flags}
+    if torch.cuda.is_available():
+        out["cuda_bf16"] = torch.cuda.get_device_capability()[0] >= 8
+    return out
+
+
 def _versions() -> dict:
     import torch  # the scripts import it anyway; kept local so the module works without it for env-only use
 
     out = {"python": platform.python_version(), "numpy": np.__version__, "gymnasium": gym.__version__,
-           "torch": torch.__version__}
+           "torch": torch.__version__, "bf16_matrix_units": bf16_matrix_units()}
     try:
         import mujoco
 

@@ -30,7 +30,7 @@ import experiment
 
 
 @dataclass
-class Args(experiment.RunArgs):
+class Args(experiment.RunArgs, experiment.PrecisionArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
     compile: bool = False
@@ -101,7 +101,8 @@ class SoftQNetwork(nn.Module):
         x = torch.cat([x, a], 1)
         x = F.relu(self.fc1(x), inplace=True)  # in place: a Linear's backward does not need its output
         x = F.relu(self.fc2(x), inplace=True)
-        x = self.fc3(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            x = self.fc3(x.float())
         return x
 
 
@@ -124,8 +125,10 @@ class Actor(nn.Module):
     def forward(self, x):
         x = F.relu(self.fc1(x), inplace=True)
         x = F.relu(self.fc2(x), inplace=True)
-        mean = self.fc_mean(x)
-        log_std = self.fc_logstd(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the heads and log-density stay fp32
+            x = x.float()
+            mean = self.fc_mean(x)
+            log_std = self.fc_logstd(x)
         log_std = torch.tanh(log_std)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
         return mean, log_std
@@ -208,25 +211,28 @@ def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps):
     return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
 
 
-def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps):
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, bf16=False):
     """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
-    data = (obs, actions, next_obs, dones, rewards). Returns the loss terms and Q-values for logging."""
-    out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps)
+    data = (obs, actions, next_obs, dones, rewards). bf16: the loss's hidden layers in bf16 under autocast (fp32
+    weights, heads, losses and targets; each weight cast once per step). Returns the loss terms and Q-values."""
+    with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
+        out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps)
     q_optimizer.zero_grad()
     out[0].backward()
     q_optimizer.step()
     return out
 
 
-def update_actor(actor, qf1, qf2, actor_optimizer, alpha, b_obs, eps, tune=None):
+def update_actor(actor, qf1, qf2, actor_optimizer, alpha, b_obs, eps, tune=None, bf16=False):
     """One actor step (LeanRL's update_pol) with the critics frozen (the loss needs dQ/da only, not the critics'
     weight gradients); then, with tune = (log_alpha, a_optimizer, target_entropy), one alpha step on this actor
     step's log pi (SB3's order; CleanRL draws it again after the step). Returns actor_loss, log_pi, alpha_loss and
-    the new alpha."""
+    the new alpha. bf16: as in update_critics."""
     q_params = [*qf1.parameters(), *qf2.parameters()]
     for p in q_params:
         p.requires_grad_(False)
-    actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps)
+    with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):
+        actor_loss, log_pi = actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps)
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
@@ -284,6 +290,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
 
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    bf16 = args.precision == "bf16"  # bf16 matmuls in the updates (experiment.PrecisionArgs)
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
@@ -386,7 +393,7 @@ if __name__ == "__main__":
             b_obs = data[0]
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
-                torch.randn(args.batch_size, act_dim, device=device))
+                torch.randn(args.batch_size, act_dim, device=device), bf16)
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(
@@ -394,7 +401,7 @@ if __name__ == "__main__":
                 ):  # compensate for the delay by doing 'actor_update_interval' instead of 1
                     actor_loss, log_pi, alpha_loss, alpha = update_actor(
                         actor, qf1, qf2, actor_optimizer, alpha, b_obs, torch.randn(args.batch_size, act_dim, device=device),
-                        (log_alpha, a_optimizer, target_entropy) if args.autotune else None)
+                        (log_alpha, a_optimizer, target_entropy) if args.autotune else None, bf16)
 
             # update the target networks
             if iteration % args.target_network_frequency == 0:

@@ -29,7 +29,7 @@ import experiment
 
 
 @dataclass
-class Args(experiment.RunArgs):
+class Args(experiment.RunArgs, experiment.PrecisionArgs):
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
 
@@ -93,7 +93,8 @@ class QNetwork(nn.Module):
         x = torch.cat([x, a], 1)
         x = F.relu(self.fc1(x))
         x = F.relu(self.fc2(x))
-        x = self.fc3(x)
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            x = self.fc3(x.float())
         return x
 
 
@@ -111,7 +112,8 @@ class Actor(nn.Module):
     def forward(self, x):
         x = F.relu(self.fc1(x))
         x = F.relu(self.fc2(x))
-        x = torch.tanh(self.fc_mu(x))
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
+            x = torch.tanh(self.fc_mu(x.float()))
         return x * self.action_scale + self.action_bias
 
 
@@ -158,11 +160,12 @@ def add_exploration_noise(actions, scale):
 
 
 def update_critics(target_actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, gamma, data, noise, noise_clip, low,
-                   high):
+                   high, bf16=False):
     """One step of both critics on the clipped double-Q target (Fujimoto et al. 2018, Alg. 1); data = (obs, actions,
-    next_obs, dones, rewards), noise = the target-policy smoothing draw N(0, policy_noise^2), before clipping."""
+    next_obs, dones, rewards), noise = the target-policy smoothing draw N(0, policy_noise^2), before clipping. bf16:
+    the hidden layers in bf16 under autocast (fp32 weights, output layers, targets and losses)."""
     b_obs, b_actions, b_next_obs, b_dones, b_rewards = data
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast(noise.device.type, torch.bfloat16, enabled=bf16):
         clipped_noise = noise.clamp(-noise_clip, noise_clip) * target_actor.action_scale
         next_state_actions = (target_actor(b_next_obs) + clipped_noise).clamp(low, high)
         qf1_next_target = qf1_target(b_next_obs, next_state_actions)
@@ -170,8 +173,9 @@ def update_critics(target_actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, 
         min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
         next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (min_qf_next_target).view(-1)
 
-    qf1_a_values = qf1(b_obs, b_actions).view(-1)
-    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    with torch.autocast(noise.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
+        qf1_a_values = qf1(b_obs, b_actions).view(-1)
+        qf2_a_values = qf2(b_obs, b_actions).view(-1)
     qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
     qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
     qf_loss = qf1_loss + qf2_loss
@@ -183,9 +187,10 @@ def update_critics(target_actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, 
     return qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values
 
 
-def update_actor(actor, qf1, actor_optimizer, b_obs):
-    """One deterministic policy-gradient step on -Q1(s, mu(s)) (TD3 uses the first critic only)."""
-    actor_loss = -qf1(b_obs, actor(b_obs)).mean()
+def update_actor(actor, qf1, actor_optimizer, b_obs, bf16=False):
+    """One deterministic policy-gradient step on -Q1(s, mu(s)) (TD3 uses the first critic only); bf16 as above."""
+    with torch.autocast(b_obs.device.type, torch.bfloat16, enabled=bf16):
+        actor_loss = -qf1(b_obs, actor(b_obs)).mean()
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
@@ -234,6 +239,7 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
 
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    bf16 = args.precision == "bf16"  # bf16 matmuls in the updates (experiment.PrecisionArgs)
 
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
@@ -322,10 +328,10 @@ if __name__ == "__main__":
             noise = torch.randn_like(data[1], device=device) * args.policy_noise
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
                 target_actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, args.gamma, data, noise,
-                args.noise_clip, b_low, b_high)
+                args.noise_clip, b_low, b_high, bf16)
 
             if iteration % args.policy_frequency == 0:
-                actor_loss = update_actor(actor, qf1, actor_optimizer, data[0])
+                actor_loss = update_actor(actor, qf1, actor_optimizer, data[0], bf16)
                 # update the target networks
                 update_targets(((actor, target_actor), (qf1, qf1_target), (qf2, qf2_target)), args.tau)
 
