@@ -346,3 +346,58 @@ def test_ace_update_functions_match_plain_update():
                                                 for p in net.parameters()])
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def rel_err(a, b):
+    """max |a - b| / max |b|: bf16 keeps 8 bits of mantissa (relative rounding 2^-9 per op), matmuls accumulate in
+    fp32, so two hidden layers stay well under 1% of the values' scale."""
+    return ((a.float() - b).abs().max() / b.abs().max()).item()
+
+
+@pytest.mark.parametrize("module,k", [(sac, 0), (dosac, 0), (dosac, 4)], ids=["sac", "dosac", "dosac_k4"])
+def test_bf16_update_within_tolerance_of_fp32(module, k):
+    """Test that --precision bf16 changes the numbers (bf16 runs) by little: from the same width-256 networks and
+    batch, update_critics and update_actor (and DoSAC's update_reconstructor) with bf16 give losses, Q-values and
+    log pi within 2% (of the largest value) of fp32 (measured: under 0.5%) and gradients within 10% in norm
+    (measured: 0.1-6%, the worst the first layers' weights, whose batch sums cancel most), and leave the weights fp32;
+    whether that changes learning is the parity benchmark's question (README, Speed)."""
+    import copy
+    torch.manual_seed(0)
+    actor = module.InterventionalActor(ENV, 256) if module is dosac else module.Actor(ENV, 256)
+    nets = [actor, *[module.SoftQNetwork(ENV, 256) for _ in range(4)]]
+    if module is dosac:
+        nets.append(dosac.Reconstructor(ENV, 256))
+    data = batch()
+    g = torch.Generator().manual_seed(1)
+    eps_q, eps_pi = torch.randn(B, ACT, generator=g), torch.randn(B, ACT, generator=g)
+    z = (torch.randn(k + 1, B, OBS + ACT, generator=g),) if module is dosac else ()
+    with torch.autocast("cpu", torch.bfloat16):  # the output layers run in fp32 inside the autocast
+        heads = [*(nets[0](data[0], z[0][0]) if z else nets[0](data[0])), nets[1](data[0], data[1]),
+                 *(nets[5](data[0]) if z else ())]
+    assert [h.dtype for h in heads] == [torch.float32] * len(heads)
+    runs = []
+    for bf16 in (False, True):
+        actor, qf1, qf2, qf1_t, qf2_t, *recon = copy.deepcopy(nets)
+        q_opt = torch.optim.Adam([*qf1.parameters(), *qf2.parameters()], lr=1e-3)
+        a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3)
+        out = module.update_critics(actor, qf1, qf2, qf1_t, qf2_t, q_opt, torch.tensor(0.2), 0.99, data, eps_q, *z,
+                                    bf16=bf16)
+        q_grads = [p.grad.clone() for p in qf1.parameters()]
+        actor_loss, log_pi, _, _ = module.update_actor(actor, qf1, qf2, a_opt, torch.tensor(0.2), data[0], eps_pi,
+                                                       *z, bf16=bf16)
+        values = [out[0], out[3], out[4], actor_loss, log_pi]
+        grads = q_grads + [p.grad.clone() for p in actor.parameters()]
+        if recon:
+            r_opt = torch.optim.Adam(list(recon[0].parameters()), lr=1e-3)
+            past, mask = torch.randn(B, OBS + ACT, generator=torch.Generator().manual_seed(2)), torch.ones(B, 1)
+            values.append(dosac.update_reconstructor(recon[0], r_opt, data[0], past, mask, bf16=bf16))
+            grads += [p.grad.clone() for p in recon[0].parameters()]
+        assert all(p.dtype == torch.float32 for net in (actor, qf1, qf2, *recon) for p in net.parameters())
+        assert all(v.dtype == torch.float32 for v in values)  # output layers, losses and log-densities in fp32
+        runs.append((values, grads))
+    (v32, g32), (v16, g16) = runs
+    errors = [rel_err(a, b) for a, b in zip(v16, v32)]
+    assert max(errors) < 0.02, errors
+    assert max(errors) > 0, "bf16 gave fp32's numbers exactly: the hidden layers did not run in bf16"
+    for a, b in zip(g16, g32):
+        assert ((a - b).norm() / b.norm()).item() < 0.1
