@@ -205,3 +205,16 @@ def test_mujoco_evidence_experiments_plan_their_cells(tmp_path):
     assert equal[0] == "equal-hp: 6 runs, 0 already done, 6 to run"
     paper_sac = next(line for line in equal if "--exp-name sac_paper_hp " in line)
     assert "--hidden-dim 512 --policy-lr 1e-3 --q-lr 1e-3" in paper_sac and "--eval-confounder-stds 0.3" in paper_sac
+
+
+def test_speed_benchmark_measures_updates_per_second(tmp_path):
+    """Test that benchmark/speed.py times U updates by the subtraction of two whole runs and prints a row per
+    contender and precision, with bf16 / fp32."""
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "speed.py"), "--env-id", "Pendulum-v1", "--warmup",
+                          "300", "--updates", "60", "--repeats", "1", "--no-sb3", "--only", "sac 256 fp32",
+                          "sac 256 bf16"], capture_output=True, text=True, check=True, cwd=tmp_path).stdout
+    rows = {line.split("|")[1].strip(): line.split("|") for line in out.splitlines() if line.startswith("| sac")}
+    assert set(rows) == {"sac 256 fp32", "sac 256 bf16"}
+    assert all(float(r[2]) > 0 for r in rows.values())
+    assert rows["sac 256 bf16"][5].strip().endswith("x")
+    assert "load average" in out
