@@ -87,6 +87,43 @@ def improvement(x, y, reps=REPS, seed=0):
     return float(point["x,y"]), float(ci["x,y"][0]), float(ci["x,y"][1])
 
 
+def paired_difference(x, y, reps=REPS, seed=0):
+    """Mean of the per-seed differences y - x (runs paired by seed) and its 95% percentile bootstrap interval (arch's
+    IIDBootstrap, which rliable uses underneath)."""
+    from arch.bootstrap import IIDBootstrap
+
+    d = np.asarray(y, dtype=float) - np.asarray(x, dtype=float)
+    boot = IIDBootstrap(d, seed=np.random.default_rng(seed))
+    lo, hi = boot.conf_int(np.mean, reps=reps, method="percentile")[:, 0]
+    return float(d.mean()), float(lo), float(hi)
+
+
+def parity_markdown(table_cells, a="fp32", b="bf16"):
+    """For every method X_a with an X_b beside it on the same env: both means and the paired difference b - a over
+    the seeds the two share, with its bootstrap interval, clean evaluation and the last periodic curve point."""
+    rows = []
+    for (m, e), c in table_cells.items():
+        other = table_cells.get((m.removesuffix(f"_{a}") + f"_{b}", e))
+        if not m.endswith(f"_{a}") or other is None:
+            continue
+        shared = sorted(set(c["seeds"]) & set(other["seeds"]))
+        if len(shared) < 2:
+            continue
+        pick = lambda cell: [s for seed, s in zip(cell["seeds"], cell["clean"]["scores"]) if seed in shared]  # noqa: E731
+        x, y = pick(c), pick(other)
+        d, lo, hi = paired_difference(x, y)
+        (mx, sx), (my, sy) = mean_se(x), mean_se(y)
+        verdict = "no difference resolved" if lo <= 0 <= hi else ("higher" if lo > 0 else "lower") + f" with {b}"
+        rows.append(f"| {m.removesuffix(f'_{a}')} | {e} | {len(shared)} | {mx:.1f} ± {sx:.1f} | {my:.1f} ± {sy:.1f} | "
+                    f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}] | {verdict} |")
+    if not rows:
+        return []
+    return [f"## {a} against {b}", "",
+            f"Clean evaluation return; the difference {b} - {a} is the mean over seeds of each seed's pair (same seed:",
+            "same initial weights and random phase) with a 95% percentile bootstrap interval.", "",
+            f"| method | env | seeds | {a} | {b} | {b} - {a} [95% CI] | |", "|---|---|---|---|---|---|---|", *rows, ""]
+
+
 def cells(runs):
     """(method, env) -> the numbers of every table cell."""
     groups = defaultdict(list)
@@ -226,6 +263,7 @@ def markdown(table_cells, folder, commands=()):
                        lambda c: f"{c[name]['iqm']:.1f} [{c[name]['iqm_ci'][0]:.1f}, {c[name]['iqm_ci'][1]:.1f}]")
         lines.append("")
     lines += improvement_markdown(table_cells)
+    lines += parity_markdown(table_cells)
     lines += lq_markdown(table_cells)
     lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",
               "|---|---|---|---|---|"]

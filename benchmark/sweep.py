@@ -30,6 +30,8 @@ EXPERIMENTS = {
                      "width 256 and equal learning rates, and SAC trained clean; 100k steps",
     "equal-hp": "Walker2d-v4 under the paper's iid std 1.0, evaluated clean, confounded and over Fig. 4's stds: SAC at "
                 "CleanRL's defaults, SAC at the paper's (512, lr 1e-3), DoSAC at its defaults; 100k steps",
+    "bf16-parity": "--precision fp32 against bf16, trained clean: SAC (width 256) on Hopper-v4 and HalfCheetah-v4 at "
+                   "50k steps, DoSAC (its width 512) on Hopper-v4 at 30k; the report pairs each seed's two runs",
 }
 LQ_ID = "ConfoundedLQ-v0"
 LQ_BUDGET = 12_000
@@ -88,7 +90,18 @@ def equal_hp_cells():
             "dosac": ("Walker2d-v4", "dosac", paper)}
 
 
-CELLS = {"confounded-lq": lq_cells, "mujoco-memory": mujoco_memory_cells, "equal-hp": equal_hp_cells}
+def bf16_parity_cells():
+    """Does bf16 change learning? Each cell in both precisions, same seeds (so the same initial weights and random
+    phase), a budget of its own (the fourth element), evaluated every 5k steps, checkpointed every 10k."""
+    flags = ["--confounder", "none", "--eval-frequency", "5000", "--checkpoint-frequency", "10000"]
+    base = {"sac": ("Hopper-v4", "sac", 50_000), "sac_halfcheetah": ("HalfCheetah-v4", "sac", 50_000),
+            "dosac512": ("Hopper-v4", "dosac", 30_000)}  # DoSAC at its default width, 512
+    return {f"{name}_{precision}": (env_id, algo, [*flags, "--precision", precision], budget)
+            for name, (env_id, algo, budget) in base.items() for precision in ("fp32", "bf16")}
+
+
+CELLS = {"confounded-lq": lq_cells, "mujoco-memory": mujoco_memory_cells, "equal-hp": equal_hp_cells,
+         "bf16-parity": bf16_parity_cells}
 CELL_BUDGETS = {"confounded-lq": LQ_BUDGET, "mujoco-memory": MUJOCO_BUDGET, "equal-hp": MUJOCO_BUDGET}
 
 
@@ -127,9 +140,9 @@ def plan(args):
     if args.experiment in CELLS:  # seed-major: a sweep stopped early has whole seeds of every cell
         cells = [(label, cell) for label, cell in CELLS[args.experiment]().items() if not args.cells or label in args.cells]
         for seed in args.seeds:
-            for label, (env_id, algo, flags) in cells:
+            for label, (env_id, algo, flags, *own_budget) in cells:  # a cell may carry its own budget
                 run_name = f"{args.name}/{env_id}__{label}__{seed}"
-                budget = args.total_timesteps or CELL_BUDGETS[args.experiment]
+                budget = args.total_timesteps or (own_budget[0] if own_budget else CELL_BUDGETS[args.experiment])
                 cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed), "--exp-name",
                        label, "--run-name", run_name, "--total-timesteps", str(budget), *flags, *args.extra]
                 runs.append((run_name, Path("runs") / args.name / "logs" / f"{env_id}__{label}__{seed}.log", cmd))

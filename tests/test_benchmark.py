@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 import slurm_cluster
+from benchmark import report as report_py
 from conftest import ROOT
 
 SWEEP = ["--algos", "sac", "td3", "--env-ids", "Pendulum-v1", "--seeds", "1", "2", "--workers", "2"]
@@ -218,3 +219,35 @@ def test_speed_benchmark_measures_updates_per_second(tmp_path):
     assert all(float(r[2]) > 0 for r in rows.values())
     assert rows["sac 256 bf16"][5].strip().endswith("x")
     assert "load average" in out
+
+
+def test_bf16_parity_experiment_pairs_precisions_with_budgets_of_their_own(tmp_path):
+    """Test that bf16-parity plans each cell in fp32 and bf16 side by side, clean, at the cell's own budget (SAC 50k,
+    DoSAC 30k) unless --total-timesteps says otherwise."""
+    lines = sweep("--experiment", "bf16-parity", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert lines[0] == "bf16-parity: 6 runs, 0 already done, 6 to run"
+    labels = [line.split("--exp-name ")[1].split()[0] for line in lines[1:]]
+    assert labels == ["sac_fp32", "sac_bf16", "sac_halfcheetah_fp32", "sac_halfcheetah_bf16", "dosac512_fp32",
+                      "dosac512_bf16"]
+    for label, line in zip(labels, lines[1:]):
+        assert f"--precision {label.rsplit('_', 1)[1]}" in line and "--confounder none" in line
+        assert f"--total-timesteps {30000 if 'dosac' in label else 50000}" in line
+    short = sweep("--experiment", "bf16-parity", "--seeds", "1", "--total-timesteps", "2000", "--dry-run", cwd=tmp_path)
+    assert all("--total-timesteps 2000" in line for line in short.stdout.splitlines()[1:])
+
+
+def test_parity_table_pairs_seeds_and_bounds_the_difference():
+    """Test that the report's fp32-vs-bf16 table takes each seed's pair, and that its interval holds the paired mean
+    difference and excludes 0 only for a consistent shift."""
+    def cell(seeds, scores):
+        return {"seeds": seeds, "clean": {"scores": scores}}
+    shifted = {("sac_fp32", "Hopper-v4"): cell([1, 2, 3, 4], [100.0, 200.0, 300.0, 400.0]),
+               ("sac_bf16", "Hopper-v4"): cell([1, 2, 3, 4, 5], [110.0, 212.0, 309.0, 411.0, 9999.0])}
+    row = next(line for line in report_py.parity_markdown(shifted) if line.startswith("| sac |"))
+    assert "| 4 |" in row and "+10.5 [" in row and row.endswith("higher with bf16 |")
+    d, lo, hi = report_py.paired_difference([100, 200, 300, 400], [110, 212, 309, 411])
+    assert d == 10.5 and 9.0 <= lo < d < hi <= 12.0
+    noisy = {("sac_fp32", "Hopper-v4"): cell([1, 2, 3], [100.0, 200.0, 300.0]),
+             ("sac_bf16", "Hopper-v4"): cell([1, 2, 3], [150.0, 160.0, 310.0])}
+    assert next(line for line in report_py.parity_markdown(noisy) if line.startswith("| sac |")).endswith(
+        "no difference resolved |")
