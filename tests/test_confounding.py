@@ -222,3 +222,53 @@ def test_check_env_passes_on_new_kinds(kind):
     """Test gymnasium's env checker on the ma and replace kinds."""
     check_env(ConfoundedAction(gym.make("Pendulum-v1").unwrapped, kind=kind, horizon=2, prob=0.3, seed=0),
               skip_render_check=True)
+
+
+def test_wrapper_defaults_are_the_papers_iid_noise():
+    """Test the documented defaults of ConfoundedAction(env): iid N(0, 1), clipped, no memory, no replacement."""
+    c = ConfoundedAction(RecordingEnv()).confounder
+    assert (c.kind, c.mean, c.std, c.rho, c.clip, c.horizon, c.ma_average, c.shared, c.prob) == \
+        ("iid", 0.0, 1.0, 0.0, True, 0, False, False, 0.0)
+
+
+def test_non_box_error_names_the_space():
+    """Test that the refusal of a non-Box action space says which space it got."""
+    with pytest.raises(ValueError, match="got Discrete"):
+        ConfoundedAction(gym.make("CartPole-v1"))
+
+
+def test_ar1_starts_each_episode_stationary():
+    """Test that the first u of every episode already has the marginal std sigma (u_0 ~ N(mu, sigma^2) at reset),
+    not the innovation's sigma sqrt(1 - rho^2) (0.31 at rho 0.95) that a u_0 = 0 would give."""
+    u, ep = collect_u(30000, kind="ar1", std=1.0, rho=0.95, episode_length=5)
+    first = u[np.r_[0, np.flatnonzero(ep[1:] != ep[:-1]) + 1]]
+    np.testing.assert_allclose(first.std(0), 1.0, rtol=0.06)  # about 6000 episodes: 4 standard errors of a std
+
+
+def test_replace_reports_u_as_executed_minus_nominal():
+    """Test that replace's info["u"] is what was added: the executed action minus the nominal one."""
+    env = ConfoundedAction(RecordingEnv(bound=2.0), kind="replace", prob=1.0, seed=0)
+    env.reset(seed=0)
+    nominal = np.array([0.5, -0.5])
+    for _ in range(20):
+        info = env.step(nominal)[-1]
+        np.testing.assert_allclose(info["u"], info["executed_action"] - nominal)
+        assert np.any(info["u"] != 0)
+
+
+def test_reset_passes_options_and_seeds_a_stream_apart_from_the_envs():
+    """Test that reset hands options to the env, and that the wrapper's generator, reseeded with the env's seed, is
+    not the env's own stream (gymnasium seeds np_random from SeedSequence(seed): ours adds a spawn key)."""
+    seen = []
+
+    class OptionsEnv(RecordingEnv):
+        def reset(self, *, seed=None, options=None):
+            seen.append(options)
+            return super().reset(seed=seed, options=options)
+
+    env = ConfoundedAction(OptionsEnv(), kind="none", seed=0)  # none draws nothing at reset: both streams fresh
+    env.reset(seed=7, options={"start": 3})
+    assert seen == [{"start": 3}]
+    ours = env.rng.normal(size=8)
+    theirs = env.unwrapped.np_random.normal(size=8)
+    assert not np.allclose(ours, theirs)
