@@ -137,7 +137,6 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  horizon=horizon, ma_average=ma_average, shared=shared, prob=prob)
         gym.Wrapper.__init__(self, env)
         self.confounder = Confounder(kind, mean, std, rho, clip, horizon, ma_average, shared, prob)
-        self._seed = seed
         self.rng = np.random.default_rng(seed)
         self.u = np.zeros(env.action_space.shape)
         self._history = np.zeros((horizon + 1, *env.action_space.shape))

@@ -272,3 +272,19 @@ def test_reset_passes_options_and_seeds_a_stream_apart_from_the_envs():
     ours = env.rng.normal(size=8)
     theirs = env.unwrapped.np_random.normal(size=8)
     assert not np.allclose(ours, theirs)
+
+
+def test_spec_records_every_argument_and_remakes_the_same_confounder():
+    """Test that the wrapper's spec (gymnasium's RecordConstructorArgs) records every constructor argument, so that
+    gym.make(env.spec) rebuilds the same confounder, stream included."""
+    kwargs = {"kind": "ma", "mean": 0.1, "std": 0.3, "rho": 0.5, "clip": False, "seed": 3, "horizon": 2,
+              "ma_average": True, "shared": True, "prob": 0.2}
+    env = ConfoundedAction(gym.make("Pendulum-v1"), **kwargs)
+    assert env.spec.additional_wrappers[-1].kwargs == kwargs
+    again = gym.make(env.spec)
+    assert isinstance(again, ConfoundedAction) and again.confounder == env.confounder
+    streams = []
+    for e in (env, again):
+        e.reset(seed=5)
+        streams.append([e.step(np.zeros(1, np.float32))[-1]["u"] for _ in range(5)])
+    np.testing.assert_array_equal(streams[0], streams[1])
