@@ -190,3 +190,36 @@ def test_on_policy_time_limit_bootstraps_unless_told_not_to(script, toy_envs, wo
             values[flag] = float(agent.get_value(agent.normalize(np.zeros((1, 1), np.float32))))
     ratio = values["--bootstrap-truncation"] / values["--no-bootstrap-truncation"]
     assert ratio == pytest.approx(2.0, rel=0.15), values
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg", "ace"])
+def test_replay_buffer_stores_wraps_samples_and_restores(algo):
+    """Test the off-policy scripts' own ReplayBuffer: each env's row lands in order, the ring wraps and marks itself
+    full, sampling draws only filled rows and returns (obs, actions, next_obs, dones, rewards) row-aligned, and a
+    state_dict round trip restores rows, position and the sampling stream."""
+    module = importlib.import_module(f"{algo}_continuous_action")
+    rb = module.ReplayBuffer(5, 2, 1, torch.device("cpu"), seed=0)
+
+    def rows(t):  # row t: obs (t, -t), action t/10, next_obs (t + 1, -t - 1), reward 10 t, done t odd
+        return (np.array([[t, -t]], np.float32), np.array([[t + 1, -t - 1]], np.float32), np.array([[t / 10]]),
+                np.array([10.0 * t]), np.array([t % 2 == 1]))
+
+    for t in range(3):
+        rb.add(*rows(t))
+    assert (rb.pos, rb.full) == (3, False)
+    obs, act, next_obs, dones, rew = rb.sample(200)
+    t = obs[:, 0]
+    assert set(t.tolist()) == {0.0, 1.0, 2.0}  # only the filled rows
+    torch.testing.assert_close(obs[:, 1], -t)
+    torch.testing.assert_close(act[:, 0], t / 10)
+    torch.testing.assert_close(next_obs[:, 0], t + 1)
+    torch.testing.assert_close(rew[:, 0], 10 * t)
+    torch.testing.assert_close(dones[:, 0], (t % 2 == 1).float())
+    rb.add(*(np.concatenate(x) for x in zip(*[rows(t) for t in (3, 4, 5)])))  # three envs in one step: wraps
+    assert (rb.pos, rb.full) == (1, True) and rb.obs[0, 0] == 5.0
+    assert set(rb.sample(300)[0][:, 0].tolist()) == {1.0, 2.0, 3.0, 4.0, 5.0}
+    copy = module.ReplayBuffer(5, 2, 1, torch.device("cpu"), seed=1)
+    copy.load_state_dict(rb.state_dict())
+    assert (copy.pos, copy.full) == (rb.pos, rb.full)
+    for a, b in zip(copy.sample(50), rb.sample(50)):
+        torch.testing.assert_close(a, b)
