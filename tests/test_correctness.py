@@ -89,6 +89,8 @@ def test_evaluate_clips_every_policy_to_the_action_box(kind):
     if kind == "none":
         np.testing.assert_array_equal(sent, np.tile([1.0, -0.5], (8, 1)))
         assert out["returns"] == [pytest.approx(-4 * 1.25)] * 2
+    assert out["lengths"] == [4, 4] and out["mean"] == pytest.approx(np.mean(out["returns"]))
+    assert out["std"] == pytest.approx(np.std(out["returns"]))
 
 
 @pytest.mark.parametrize("script", ["td3_continuous_action", "ddpg_continuous_action"])
