@@ -288,3 +288,14 @@ def test_spec_records_every_argument_and_remakes_the_same_confounder():
         e.reset(seed=5)
         streams.append([e.step(np.zeros(1, np.float32))[-1]["u"] for _ in range(5)])
     np.testing.assert_array_equal(streams[0], streams[1])
+
+
+def test_constructor_seed_decides_without_a_reset_seed():
+    """Test that the seed given to the constructor fixes the stream when reset gets no seed of its own."""
+    streams = []
+    for seed in (4, 4, 5):
+        env = ConfoundedAction(RecordingEnv(), kind="iid", seed=seed)
+        env.reset()
+        streams.append(np.array([env.step(np.zeros(2))[-1]["u"] for _ in range(5)]))
+    np.testing.assert_array_equal(streams[0], streams[1])
+    assert not np.allclose(streams[0], streams[2])
