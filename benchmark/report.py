@@ -295,7 +295,7 @@ def training_curve(run_dir, n=50):
     return np.array([e.step for e in events]), np.array([e.value for e in events])
 
 
-def band(ax, curves, label):
+def band(ax, curves, label, color=None):
     """Mean +- standard error of curves given as (x, y), on a common grid over the range all of them cover."""
     curves = [c for c in curves if c is not None and len(c[0]) > 0]
     if not curves:
@@ -305,8 +305,8 @@ def band(ax, curves, label):
     ys = np.array([np.interp(grid, x, y) for x, y in curves])
     mean = ys.mean(0)
     se = ys.std(0, ddof=1) / np.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
-    ax.plot(grid, mean, label=f"{label} (n={len(ys)})")
-    ax.fill_between(grid, mean - se, mean + se, alpha=0.25)
+    ax.plot(grid, mean, label=f"{label} (n={len(ys)})", color=color)
+    ax.fill_between(grid, mean - se, mean + se, alpha=0.25, color=color)
 
 
 def plots(runs, out):
@@ -317,6 +317,7 @@ def plots(runs, out):
 
     envs = sorted({r["env"] for r in runs})
     methods = sorted({r["method"] for r in runs})
+    colors = {m: f"C{i % 10}" for i, m in enumerate(methods)}  # one colour per method in every panel
     written = []
     rows = [("training return", None), ("evaluation, clean", "clean"), ("evaluation, confounded", "confounded")]
     fig, axes = plt.subplots(3, len(envs), figsize=(4.5 * len(envs), 9), squeeze=False)
@@ -329,12 +330,13 @@ def plots(runs, out):
                 else:
                     curves = [(np.array([p["step"] for p in r["summary"]["eval"].get("periodic", [])]),
                                np.array([p[key] for p in r["summary"]["eval"].get("periodic", [])])) for r in group]
-                band(axes[i][j], curves, m)
+                band(axes[i][j], curves, m, colors[m])
         axes[0][j].set_title(env)
         for i, (title, _) in enumerate(rows):
             axes[i][j].set_ylabel(title)
             axes[i][j].set_xlabel("environment steps")
-    axes[0][0].legend(fontsize=8)
+    for j in range(len(envs)):  # each env's methods named above its column
+        axes[0][j].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "learning_curves.png", dpi=100)
     plt.close(fig)
