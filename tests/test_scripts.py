@@ -123,6 +123,9 @@ CASES += [("dosac_continuous_action.py", *case) for case in DOSAC_BAD_INPUT]
 CASES += [(script, *case) for script in ON_POLICY for case in ON_POLICY_BAD_INPUT]
 CASES += [("rpo_continuous_action.py", ["--rpo-alpha", "-0.1"], "--rpo-alpha must be >= 0.0")]
 CASES += [("ace_continuous_action.py", ["--causal-method", "pc"], "--causal-method must be one of directlingam, sink_lasso")]
+PRECISION = ("sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
+             "ddpg_continuous_action.py", "ace_continuous_action.py")
+CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16") for script in PRECISION]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
@@ -180,3 +183,19 @@ def test_late_failure_keeps_weights_and_summary(toy_envs, tmp_path):
     assert "eval" not in summary and summary["train"]["episodes"] > 0 and summary["global_step"] == 500
     assert (tmp_path / summary["model_path"]).is_file()
     assert not (tmp_path / "runs/late/checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("script", PRECISION)
+def test_bf16_runs_and_the_summary_says_so(script, workdir):
+    """Test that --precision bf16 trains every script that has it to the end, and that the summary records the
+    precision and what bf16 runs on here (the CPU's AMX / AVX-512 BF16 flags as /proc/cpuinfo lists them)."""
+    run_script(script, "--env-id", "Pendulum-v1", *TINY_FLAGS[script], "--eval-confounder-stds", "--precision", "bf16",
+               "--run-name", "bf16", cwd=workdir)
+    summary = read_summary(workdir, "bf16")
+    assert summary["args"]["precision"] == "bf16" and math.isfinite(summary["eval"]["clean"]["mean"])
+    units = summary["versions"]["bf16_matrix_units"]
+    try:
+        flags = open("/proc/cpuinfo").read().split()
+    except OSError:
+        flags = []
+    assert units["cpu_amx_bf16"] == ("amx_bf16" in flags) and units["cpu_avx512_bf16"] == ("avx512_bf16" in flags)
