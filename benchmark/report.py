@@ -114,6 +114,8 @@ def parity_markdown(table_cells, a="fp32", b="bf16"):
         d, lo, hi = paired_difference(x, y)
         (mx, sx), (my, sy) = mean_se(x), mean_se(y)
         verdict = "no difference resolved" if lo <= 0 <= hi else ("higher" if lo > 0 else "lower") + f" with {b}"
+        if len(shared) < 5:  # a percentile bootstrap of 2-4 values spans little more than their range
+            verdict += f" (n = {len(shared)} < 5: the interval is too narrow to judge by)"
         rows.append(f"| {m.removesuffix(f'_{a}')} | {e} | {len(shared)} | {mx:.1f} ± {sx:.1f} | {my:.1f} ± {sy:.1f} | "
                     f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}] | {verdict} |")
     if not rows:

@@ -244,10 +244,10 @@ def test_parity_table_pairs_seeds_and_bounds_the_difference():
     shifted = {("sac_fp32", "Hopper-v4"): cell([1, 2, 3, 4], [100.0, 200.0, 300.0, 400.0]),
                ("sac_bf16", "Hopper-v4"): cell([1, 2, 3, 4, 5], [110.0, 212.0, 309.0, 411.0, 9999.0])}
     row = next(line for line in report_py.parity_markdown(shifted) if line.startswith("| sac |"))
-    assert "| 4 |" in row and "+10.5 [" in row and row.endswith("higher with bf16 |")
+    assert "| 4 |" in row and "+10.5 [" in row and "higher with bf16 (n = 4 < 5" in row
     d, lo, hi = report_py.paired_difference([100, 200, 300, 400], [110, 212, 309, 411])
     assert d == 10.5 and 9.0 <= lo < d < hi <= 12.0
-    noisy = {("sac_fp32", "Hopper-v4"): cell([1, 2, 3], [100.0, 200.0, 300.0]),
-             ("sac_bf16", "Hopper-v4"): cell([1, 2, 3], [150.0, 160.0, 310.0])}
+    noisy = {("sac_fp32", "Hopper-v4"): cell([1, 2, 3, 4, 5], [100.0, 200.0, 300.0, 400.0, 500.0]),
+             ("sac_bf16", "Hopper-v4"): cell([1, 2, 3, 4, 5], [150.0, 160.0, 310.0, 380.0, 520.0])}
     assert next(line for line in report_py.parity_markdown(noisy) if line.startswith("| sac |")).endswith(
         "no difference resolved |")
