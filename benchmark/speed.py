@@ -12,6 +12,7 @@ of several threads beside another busy process collapses). The machine's load is
 SB3 is installed, if missing, into its own venv (benchmark/.sb3-venv) so it never enters the project's.
 """
 import argparse
+import functools
 import os
 import statistics
 import subprocess
@@ -25,6 +26,7 @@ SB3_VENV = ROOT / "benchmark" / ".sb3-venv"
 ONE_THREAD = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
+@functools.cache
 def sb3_python():
     """An interpreter with stable-baselines3: this one if it has it, else benchmark/.sb3-venv (made on first use)."""
     if subprocess.run([sys.executable, "-c", "import stable_baselines3"], capture_output=True).returncode == 0:
@@ -49,9 +51,9 @@ def ours_command(script, flags):
     return command
 
 
-def sb3_command(python, hidden=256):
-    def command(args, total, starts):
-        return [python, str(ROOT / "benchmark" / "sb3_sac.py"), "--env-id", args.env_id, "--total-timesteps",
+def sb3_command(hidden=256):
+    def command(args, total, starts):  # SB3 is found, or installed, only when it is about to run
+        return [sb3_python(), str(ROOT / "benchmark" / "sb3_sac.py"), "--env-id", args.env_id, "--total-timesteps",
                 str(total), "--learning-starts", str(starts), "--hidden-dim", str(hidden),
                 "--device", "cuda" if args.cuda else "cpu"]
     return command
@@ -93,7 +95,7 @@ def contenders(args):
             out[f"sac 256 {precision} compile"] = ours_command(
                 "sac_continuous_action.py", [*same, "--hidden-dim", "256", "--precision", precision, "--compile"])
     if not args.no_sb3:
-        out["sb3 sac 256 fp32"] = sb3_command(sb3_python())
+        out["sb3 sac 256 fp32"] = sb3_command()
     return out
 
 

@@ -83,6 +83,13 @@ def test_sac_losses_match_reference():
                                rtol=1e-5, atol=1e-5)
 
 
+def polyak(pairs, tau):
+    """Plain per-tensor Polyak averaging of each (net, target): target <- (1 - tau) target + tau net."""
+    for net, target in pairs:
+        for p, t in zip(net.parameters(), target.parameters()):
+            t.data.mul_(1 - tau).add_(p.data, alpha=tau)
+
+
 def plain_update(actor, qf1, qf2, qf1_t, qf2_t, q_opt, a_opt, log_alpha, al_opt, alpha, data, eps_q, eps_pi, z=None):
     """CleanRL's update written out plainly: critic step, actor step with the critics unfrozen, alpha step on the
     same log pi, then a per-tensor Polyak loop; z (K+1, B, z_dim) makes it DoSAC's (z_next = z for simplicity)."""
@@ -102,9 +109,7 @@ def plain_update(actor, qf1, qf2, qf1_t, qf2_t, q_opt, a_opt, log_alpha, al_opt,
     al_opt.zero_grad()
     alpha_loss.backward()
     al_opt.step()
-    for net, target in ((qf1, qf1_t), (qf2, qf2_t)):
-        for p, t in zip(net.parameters(), target.parameters()):
-            t.data.copy_(0.005 * p.data + 0.995 * t.data)
+    polyak([(qf1, qf1_t), (qf2, qf2_t)], 0.005)
     return log_alpha.exp().detach()
 
 
@@ -225,12 +230,6 @@ def ref_mu(actor, x):
     """TD3's and DDPG's deterministic actor, out of place, from the module's own weights."""
     return torch.tanh(F.linear(ref_mlp(actor, x), actor.fc_mu.weight, actor.fc_mu.bias)) * actor.action_scale \
         + actor.action_bias
-
-
-def polyak(pairs, tau):
-    for net, target in pairs:
-        for p, t in zip(net.parameters(), target.parameters()):
-            t.data.mul_(1 - tau).add_(p.data, alpha=tau)
 
 
 BOUND = 0.5  # the bounds given to TD3's target clamp: tighter than the box, so that the clamp acts
