@@ -13,6 +13,7 @@ SB3 is installed, if missing, into its own venv (benchmark/.sb3-venv) so it neve
 """
 import argparse
 import functools
+import math
 import os
 import statistics
 import subprocess
@@ -68,9 +69,13 @@ def wall(cmd):
 
 
 def updates_per_second(command, args):
-    """U / (wall(W + U) - wall(W)): learning starts at step W - 1 in both runs."""
+    """U / (wall(W + U) - wall(W)): learning starts at step W - 1 in both runs. NaN when the U updates took no
+    measurable time beyond the noise of the two runs (long <= short): raise --updates."""
     short = wall(command(args, args.warmup, args.warmup - 1))
     long = wall(command(args, args.warmup + args.updates, args.warmup - 1))
+    if long <= short:
+        print(f"warning: W + U run took {long:.2f} s, W run {short:.2f} s: U too small to measure", file=sys.stderr)
+        return math.nan
     return args.updates / (long - short)
 
 
@@ -122,12 +127,14 @@ def main():
         for name, command in runs.items():
             results[name].append(updates_per_second(command, args))
     print(f"after: {load()}\n")
-    med = {name: statistics.median(v) for name, v in results.items()}
+    results = {name: [x for x in v if not math.isnan(x)] for name, v in results.items()}
+    med = {name: statistics.median(v) if v else math.nan for name, v in results.items()}
     sb3 = med.get("sb3 sac 256 fp32")
     print("| implementation | updates/s (median) | min - max | vs SB3 | bf16 / fp32 |\n|---|---|---|---|---|")
     for name, value in med.items():
         fp32 = med.get(name.replace("bf16", "fp32")) if "bf16" in name else None
-        print(f"| {name} | {value:.1f} | {min(results[name]):.1f} - {max(results[name]):.1f} | "
+        spread = f"{min(results[name]):.1f} - {max(results[name]):.1f}" if results[name] else "unmeasured"
+        print(f"| {name} | {value:.1f} | {spread} | "
               f"{f'{value / sb3:.2f}x' if sb3 else ''} | {f'{value / fp32:.2f}x' if fp32 else ''} |")
     print()
     for precision in args.precisions:

@@ -11,6 +11,7 @@ import pytest
 
 import slurm_cluster
 from benchmark import report as report_py
+from benchmark import speed as speed_py
 from conftest import ROOT
 
 SWEEP = ["--algos", "sac", "td3", "--env-ids", "Pendulum-v1", "--seeds", "1", "2", "--workers", "2"]
@@ -208,11 +209,22 @@ def test_mujoco_evidence_experiments_plan_their_cells(tmp_path):
     assert "--hidden-dim 512 --policy-lr 1e-3 --q-lr 1e-3" in paper_sac and "--eval-confounder-stds 0.3" in paper_sac
 
 
+def test_updates_per_second_subtracts_the_short_run(capsys):
+    """Test that updates/s is U over the extra wall time of the W + U run, on stand-in processes that sleep 4 ms per
+    step (startup cancels: 250/s); and that a W + U run no longer than the W run gives NaN and a warning."""
+    def sleeper(ms):
+        return lambda args, total, starts: [sys.executable, "-c", f"import time; time.sleep({total} * {ms} / 1000)"]
+    args = speed_py.argparse.Namespace(warmup=50, updates=150)
+    assert speed_py.updates_per_second(sleeper(4), args) == pytest.approx(250, rel=0.25)
+    assert speed_py.math.isnan(speed_py.updates_per_second(sleeper(0), args))
+    assert "U too small to measure" in capsys.readouterr().err
+
+
 def test_speed_benchmark_measures_updates_per_second(tmp_path):
     """Test that benchmark/speed.py times U updates by the subtraction of two whole runs and prints a row per
     contender and precision, with bf16 / fp32."""
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "speed.py"), "--env-id", "Pendulum-v1", "--warmup",
-                          "300", "--updates", "60", "--repeats", "1", "--no-sb3", "--only", "sac 256 fp32",
+                          "300", "--updates", "300", "--repeats", "1", "--no-sb3", "--only", "sac 256 fp32",
                           "sac 256 bf16"], capture_output=True, text=True, check=True, cwd=tmp_path).stdout
     rows = {line.split("|")[1].strip(): line.split("|") for line in out.splitlines() if line.startswith("| sac")}
     assert set(rows) == {"sac 256 fp32", "sac 256 bf16"}
