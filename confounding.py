@@ -34,6 +34,7 @@ __all__ = [
     "ConfoundedLQEnv",
     "make",
     "executed_actions",
+    "executed_bounds",
     "lq_stationary_cov",
     "lq_stationary_reward",
     "lq_return",
@@ -202,7 +203,9 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 class ConfoundedLQEnv(gym.Env):
     """``s_{t+1} = s_t + beta (a_t + u_t) + sigma_w w_t``, ``r_t = -|s_{t+1}|^2``, u_t an AR(1) confounder hidden
-    from the agent (only in ``info["u"]``), s_0 ~ N(0, I), 50 steps (the ``ConfoundedLQ-v0`` time limit).
+    from the agent (only in ``info["u"]``), s_0 ~ N(0, I), 50 steps (the ``ConfoundedLQ-v0`` time limit). rho = 1
+    is an episodic bias (u_0 ~ N(0, sigma^2) held all episode: ``--confounder episodic``), and the closed-form
+    returns (``lq_return``) hold for it too; the stationary ones (``lq_k_obs``) need |rho| < 1.
 
     Under do(s) the best linear gain is ``k_do = 1 / beta`` (a = -k s) whatever rho; a learner that takes replay
     data as unconfounded drifts to ``k_obs = 1 / beta + c``, c the slope of u_t on s_t in its data (``lq_k_obs``).
@@ -222,8 +225,8 @@ class ConfoundedLQEnv(gym.Env):
 
     def __init__(self, beta: float = 1.0, sigma: float = 0.5, rho: float = 0.8, sigma_w: float = 0.0, dim: int = 1,
                  action_bound: float = 3.0, moment_window: int = 5000, render_mode: str | None = None):
-        if not abs(rho) < 1:
-            raise ValueError(f"ConfoundedLQ rho must satisfy |rho| < 1, got {rho}")
+        if not abs(rho) <= 1:
+            raise ValueError(f"ConfoundedLQ rho must satisfy |rho| <= 1, got {rho}")
         if sigma < 0 or sigma_w < 0:
             raise ValueError(f"ConfoundedLQ sigma and sigma_w must be >= 0, got {sigma}, {sigma_w}")
         if beta == 0:
@@ -328,17 +331,33 @@ def make(env_id: str, confounder: Confounder, seed: int | None = None, **kwargs)
     """``gym.make(env_id, **kwargs)`` with the confounder applied: the wrapper, or on ConfoundedLQ-v0 its own AR(1)
     inside."""
     if env_id == LQ_ID:
-        if confounder.kind not in ("none", "iid", "ar1") or confounder.mean != 0.0 or confounder.shared:
-            raise ValueError(f"{LQ_ID} carries its own zero-mean AR(1) confounder: use --confounder none, iid or ar1 "
-                             f"with mean 0 (got {confounder.kind}, mean {confounder.mean})")
+        if confounder.kind not in ("none", "iid", "ar1", "episodic") or confounder.mean != 0.0 or confounder.shared:
+            raise ValueError(f"{LQ_ID} carries its own zero-mean AR(1) confounder: use --confounder none, iid, ar1 or "
+                             f"episodic (rho 1) with mean 0 (got {confounder.kind}, mean {confounder.mean})")
         sigma = 0.0 if confounder.kind == "none" else confounder.std
-        rho = confounder.rho if confounder.kind == "ar1" else 0.0
+        rho = {"ar1": confounder.rho, "episodic": 1.0}.get(confounder.kind, 0.0)
         return gym.make(env_id, sigma=sigma, rho=rho, **kwargs)
     env = gym.make(env_id, **kwargs)
     if confounder.kind == "none":
         return env
     fields = dataclasses.asdict(confounder)
     return ConfoundedAction(env, seed=seed, **fields)
+
+
+def executed_bounds(env_id: str, confounder: Confounder, action_space: gym.spaces.Box):
+    """(low, high) that the executed action a + u stays within: the action box where ``ConfoundedAction`` clips
+    the sum (its default) or no confounder acts; (None, None) where it is not clipped (ConfoundedLQ-v0, clip=False).
+
+    Example:
+        >>> box = gym.spaces.Box(-1.0, 1.0, (1,))
+        >>> [b.tolist() for b in executed_bounds("Hopper-v4", Confounder("ar1", std=0.5, rho=0.8), box)]
+        [[-1.0], [1.0]]
+        >>> executed_bounds(LQ_ID, Confounder("ar1", std=0.5, rho=0.8), box)
+        (None, None)
+    """
+    if env_id == LQ_ID or (confounder.kind != "none" and not confounder.clip):
+        return None, None
+    return action_space.low, action_space.high
 
 
 def executed_actions(actions: np.ndarray, infos: dict) -> np.ndarray:

@@ -30,6 +30,7 @@ from torch.utils.tensorboard import SummaryWriter
 import checkpoints
 import confounding
 import experiment
+import instruments
 
 
 @dataclass
@@ -87,8 +88,13 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
 
     # What the critics learn from (README, "Where the bias lives")
     critic_action: str = "nominal"
-    """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
-    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
+    """the action the critics learn from: the agent's nominal a; the executed a + u (info["executed_action"]; an
+    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives"); or iv, an
+    estimate of a + u with u hidden, the agent's own exploration draws as instruments (instruments.py)"""
+    iv_lags: int = 0
+    """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""
+    iv_frequency: int = 1000
+    """--critic-action iv: steps between refits of the two-stage least squares (its moments span the whole run)"""
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder):
@@ -466,6 +472,8 @@ if __name__ == "__main__":
         critic_loss, actor_loss_fn = torch.compile(critic_loss), torch.compile(actor_loss_fn)
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
+    iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
+        args.env_id, confounder, envs.single_action_space)) if args.critic_action == "iv" else None
     low, high = envs.single_action_space.low, envs.single_action_space.high
     action_bias, action_scale = (high + low) / 2.0, (high - low) / 2.0  # z holds actions in [-1, 1] units
     K = args.n_pseudo_past
@@ -484,6 +492,8 @@ if __name__ == "__main__":
                "recon_optimizer": recon_optimizer, "rb": rb}
     if args.autotune:
         objects |= {"log_alpha": log_alpha, "a_optimizer": a_optimizer}
+    if iv is not None:
+        objects["iv"] = iv
     start_time = time.time()
     progress = experiment.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns, learning_start_time = [], [], None
@@ -507,11 +517,14 @@ if __name__ == "__main__":
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
             actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
+            draws = (actions - action_bias) / action_scale  # in [-1, 1]
         else:
             with torch.no_grad():
                 b = torch.Tensor(obs).to(device)
-                actions, _, _ = actor.get_action(b, sample_z(args.z_source, reconstructor, rb, b, 1)[0])  # Alg. 1
-            actions = actions.cpu().numpy()
+                z = sample_z(args.z_source, reconstructor, rb, b, 1)[0]
+                eps = torch.randn(envs.num_envs, act_dim, device=device)  # the draw behind the action
+                actions, _, _ = actor.get_action(b, z, eps=eps)  # Alg. 1
+            actions, draws = actions.cpu().numpy(), eps.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -529,6 +542,10 @@ if __name__ == "__main__":
         # the critics learn from the nominal action, or from the executed a + u with --critic-action executed
         critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
         rb.add(obs, real_next_obs, critic_actions, rewards, terminations, prev_obs, prev_actions, has_prev)
+        if iv is not None:  # --critic-action iv: this step's 2SLS moments, its exploration draws the instruments
+            iv.observe(obs, actions, real_next_obs, draws, terminations | truncations)
+            if not iv.fitted or (global_step + args.num_envs) // args.iv_frequency > global_step // args.iv_frequency:
+                iv.fit()
         backdoor_actions = confounding.executed_actions(actions, infos) if args.backdoor_action == "executed" else actions
         prev_obs, prev_actions, has_prev = next_past(obs, next_obs, (backdoor_actions - action_bias) / action_scale,
                                                      terminations, truncations)
@@ -542,6 +559,8 @@ if __name__ == "__main__":
             update_start = time.time()
             data = rb.sample(args.batch_size)
             b_obs, b_next_obs, (b_prev_obs, b_prev_actions, b_has_prev) = data[0], data[2], data[5:]
+            if iv is not None:  # the critics learn from the estimated executed action
+                nominal, data[1] = data[1], iv.executed(data[0], data[1], data[2])
             reconstructor_nll = update_reconstructor(reconstructor, recon_optimizer, b_obs,
                                                      torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev, bf16)
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
@@ -578,6 +597,8 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
                 if args.autotune:
                     writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
+                if iv is not None:  # the spread of the estimated u = a~ - a (the confounder's std, when exact)
+                    writer.add_scalar("losses/iv_u_std", (data[1] - nominal).std().item(), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
             experiment.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
@@ -607,6 +628,9 @@ if __name__ == "__main__":
                   "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
         "compile_seconds": compile_seconds,
     }
+    if iv is not None:  # the fitted dynamics s' = A s + B a + c (ConfoundedLQ-v0: A = 1, B = beta when unbiased)
+        fields["iv"] = {"lags": iv.lags, "rows": iv.count, "state_matrix": iv.state_matrix,
+                        "action_matrix": iv.action_matrix}
     # a late failure must not lose the run: weights first, then the evaluation, and the summary either way
     if args.save_model:
         model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"

@@ -208,8 +208,10 @@ def _check_args(args) -> None:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if getattr(args, "precision", "fp32") not in ("fp32", "bf16"):
         raise UsageError(f"--precision must be one of fp32, bf16, got {args.precision!r}")
-    if getattr(args, "critic_action", "nominal") not in ("nominal", "executed"):
-        raise UsageError(f"--critic-action must be one of nominal, executed, got {args.critic_action!r}")
+    if getattr(args, "critic_action", "nominal") not in ("nominal", "executed", "iv"):
+        raise UsageError(f"--critic-action must be one of nominal, executed, iv, got {args.critic_action!r}")
+    if getattr(args, "iv_lags", 0) < 0 or getattr(args, "iv_frequency", 1) < 1:
+        raise UsageError(f"--iv-lags must be >= 0 and --iv-frequency >= 1, got {args.iv_lags}, {args.iv_frequency}")
     if args.eval_frequency < 0:
         raise UsageError(f"--eval-frequency must be >= 0 (0 turns periodic evaluation off), got {args.eval_frequency}")
     if hasattr(args, "learning_starts") and args.learning_starts >= args.total_timesteps:
@@ -364,12 +366,14 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
     out = lq_gains(policy, critic, envs) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
     k_hat = out["k_hat"]
     cases = {"clean": Confounder("none"), "rho": Confounder("ar1", std=sigma, rho=rho),
-             "minus_rho": Confounder("ar1", std=sigma, rho=-rho)}
+             "minus_rho": Confounder("ar1", std=sigma, rho=-rho)} if abs(rho) < 1 else {
+        "clean": Confounder("none"), "rho": Confounder("episodic", std=sigma)}  # rho 1: episodic, no -rho twin
+    out["eval"]["minus_rho"] = {"mean": float("nan"), "std": float("nan"), "closed_form": float("nan")}
     for name, confounder in cases.items():
         result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
         try:
-            closed = lq_return(k_hat, confounder.rho, beta, confounder.std if confounder.kind != "none" else 0.0,
-                               lq.sigma_w)
+            closed = lq_return(k_hat, 1.0 if confounder.kind == "episodic" else confounder.rho, beta,
+                               confounder.std if confounder.kind != "none" else 0.0, lq.sigma_w)
         except ValueError:
             closed = float("nan")
         out["eval"][name] = {"mean": result["mean"], "std": result["std"], "closed_form": closed}

@@ -27,6 +27,7 @@ from torch.utils.tensorboard import SummaryWriter
 import checkpoints
 import confounding
 import experiment
+import instruments
 
 
 @dataclass
@@ -70,8 +71,13 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
 
     # What the critics learn from (README, "Where the bias lives")
     critic_action: str = "nominal"
-    """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
-    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
+    """the action the critics learn from: the agent's nominal a; the executed a + u (info["executed_action"]; an
+    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives"); or iv, an
+    estimate of a + u with u hidden, the agent's own exploration draws as instruments (instruments.py)"""
+    iv_lags: int = 0
+    """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""
+    iv_frequency: int = 1000
+    """--critic-action iv: steps between refits of the two-stage least squares (its moments span the whole run)"""
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder):
@@ -326,6 +332,8 @@ if __name__ == "__main__":
         critic_loss, actor_loss_fn = torch.compile(critic_loss), torch.compile(actor_loss_fn)
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
+    iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
+        args.env_id, confounder, envs.single_action_space)) if args.critic_action == "iv" else None
 
     @torch.no_grad()
     def policy(x):  # the deterministic action tanh(mean), used by every evaluation
@@ -340,6 +348,8 @@ if __name__ == "__main__":
                "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "rb": rb}
     if args.autotune:
         objects |= {"log_alpha": log_alpha, "a_optimizer": a_optimizer}
+    if iv is not None:
+        objects["iv"] = iv
     start_time = time.time()
     progress = experiment.Progress(args.total_timesteps, enabled=None if args.progress else False)
     eval_history, train_returns, learning_start_time = [], [], None
@@ -360,10 +370,12 @@ if __name__ == "__main__":
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
             actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
+            draws = (actions - actor.action_bias.cpu().numpy()) / actor.action_scale.cpu().numpy()  # in [-1, 1]
         else:
             with torch.no_grad():
-                actions, _, _ = actor.get_action(torch.Tensor(obs).to(device))
-            actions = actions.cpu().numpy()
+                eps = torch.randn(envs.num_envs, act_dim, device=device)  # the draw behind the action
+                actions, _, _ = actor.get_action(torch.Tensor(obs).to(device), eps)
+            actions, draws = actions.cpu().numpy(), eps.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -381,6 +393,10 @@ if __name__ == "__main__":
         # the critics learn from the nominal action, or from the executed a + u with --critic-action executed
         critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
         rb.add(obs, real_next_obs, critic_actions, rewards, terminations)
+        if iv is not None:  # --critic-action iv: this step's 2SLS moments, its exploration draws the instruments
+            iv.observe(obs, actions, real_next_obs, draws, terminations | truncations)
+            if not iv.fitted or (global_step + args.num_envs) // args.iv_frequency > global_step // args.iv_frequency:
+                iv.fit()
 
         # TRY NOT TO MODIFY: CRUCIAL step easy to overlook
         obs = next_obs
@@ -391,6 +407,8 @@ if __name__ == "__main__":
             update_start = time.time()
             data = rb.sample(args.batch_size)
             b_obs = data[0]
+            if iv is not None:  # the critics learn from the estimated executed action
+                nominal, data[1] = data[1], iv.executed(data[0], data[1], data[2])
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
                 torch.randn(args.batch_size, act_dim, device=device), bf16)
@@ -420,6 +438,8 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
                 if args.autotune:
                     writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
+                if iv is not None:  # the spread of the estimated u = a~ - a (the confounder's std, when exact)
+                    writer.add_scalar("losses/iv_u_std", (data[1] - nominal).std().item(), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
             experiment.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,
@@ -449,6 +469,9 @@ if __name__ == "__main__":
                   "mean_last_returns": float(np.mean(train_returns[-10:])) if train_returns else None},
         "compile_seconds": compile_seconds,
     }
+    if iv is not None:  # the fitted dynamics s' = A s + B a + c (ConfoundedLQ-v0: A = 1, B = beta when unbiased)
+        fields["iv"] = {"lags": iv.lags, "rows": iv.count, "state_matrix": iv.state_matrix,
+                        "action_matrix": iv.action_matrix}
     # a late failure must not lose the run: weights first, then the evaluation, and the summary either way
     if args.save_model:
         model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"

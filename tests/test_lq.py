@@ -24,7 +24,8 @@ def rollout_returns(k, rho, episodes, beta=1.0, sigma=0.5, sigma_w=0.0, seed=0):
     return np.array(returns)
 
 
-@pytest.mark.parametrize("k, rho, sigma_w", [(1.0, 0.8, 0.0), (1.8, 0.8, 0.0), (1.8, -0.8, 0.0), (1.3, 0.5, 0.3)])
+@pytest.mark.parametrize("k, rho, sigma_w", [(1.0, 0.8, 0.0), (1.8, 0.8, 0.0), (1.8, -0.8, 0.0), (1.3, 0.5, 0.3),
+                                             (0.5, 1.0, 0.0), (1.3, 1.0, 0.2)])  # rho 1: the episodic bias
 def test_closed_form_episode_return_matches_monte_carlo(k, rho, sigma_w):
     """Test that lq_return equals the mean return of a long Monte Carlo rollout within 4 standard errors."""
     returns = rollout_returns(k, rho, 1500, sigma_w=sigma_w)
@@ -110,8 +111,26 @@ def test_make_maps_confounder_flags_onto_the_env():
     assert env.unwrapped.sigma == 0.3 and not isinstance(env, confounding.ConfoundedAction)
     assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("none")).unwrapped.sigma == 0.0
     assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("iid", rho=0.6)).unwrapped.rho == 0.0
+    assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("episodic", std=0.3)).unwrapped.rho == 1.0
     with pytest.raises(ValueError, match="carries its own zero-mean AR"):
-        confounding.make("ConfoundedLQ-v0", confounding.Confounder("episodic"))
+        confounding.make("ConfoundedLQ-v0", confounding.Confounder("ma"))
+
+
+def test_episodic_lq_holds_the_bias_drawn_at_reset():
+    """Test that rho = 1 (--confounder episodic) holds u_0 ~ N(0, sigma^2) all episode and draws it afresh at each
+    reset (its closed-form return: test_closed_form_episode_return_matches_monte_carlo)."""
+    env = confounding.make("ConfoundedLQ-v0", confounding.Confounder("episodic", std=0.5))
+    first = []
+    for episode in range(400):
+        obs, _ = env.reset(seed=episode)
+        us, done = [], False
+        while not done:
+            obs, _, term, trunc, info = env.step((-0.5 * obs).astype(np.float32))
+            us.append(info["u"][0])
+            done = term or trunc
+        assert np.ptp(us) == 0.0 and len(us) == 50
+        first.append(us[0])
+    assert np.std(first) == pytest.approx(0.5, rel=0.15) and abs(np.mean(first)) < 0.1
 
 
 def test_gains_of_a_known_policy_and_critic():

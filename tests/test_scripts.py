@@ -98,7 +98,7 @@ BAD_INPUT = [
     (["--confounder", "laplace"], "kind must be one of"),
     (["--total-timesteps", "1000", "--learning-starts", "1000"], "must be smaller than --total-timesteps"),
     (["--eval-confounder-stds", "0.5", "-0.2"], "--eval-confounder-stds must be finite and >= 0"),
-    (["--env-id", "ConfoundedLQ-v0", "--confounder", "episodic"], "carries its own zero-mean AR(1) confounder"),
+    (["--env-id", "ConfoundedLQ-v0", "--confounder", "ma"], "carries its own zero-mean AR(1) confounder"),
     (["--confounder", "ma", "--confounder-horizon", "-1"], "horizon H must be >= 0"),
     (["--confounder", "replace", "--confounder-prob", "1.5"], "prob (alpha) must lie in [0, 1]"),
     (["--eval-confounder-probs", "0.5", "2"], "--eval-confounder-probs must lie in [0, 1]"),
@@ -107,6 +107,8 @@ DOSAC_BAD_INPUT = [
     (["--z-source", "prior"], "--z-source must be one of recon_self, recon_shuffled, buffer"),
     (["--n-pseudo-past", "-1"], "--n-pseudo-past must be >= 0"),
     (["--backdoor-action", "clipped"], "--backdoor-action must be one of nominal, executed"),
+    (["--critic-action", "oracle"], "--critic-action must be one of nominal, executed, iv"),
+    (["--critic-action", "iv", "--iv-lags", "-1"], "--iv-lags must be >= 0 and --iv-frequency >= 1"),
 ]
 
 
