@@ -26,8 +26,8 @@ EXPERIMENTS = {
     "confounded-lq": "ConfoundedLQ-v0 (sigma 0.5): every method and z source at rho 0.8, controls at rho 0, and "
                      "gamma 0.9; its own cells (--algos and --env-ids do not apply; --cells picks some)",
     "mujoco-memory": "Hopper-v4 under ar1 (rho 0.8; std by --confounder-std after --, default 0.5): SAC, DoSAC paper "
-                     "mode, DoSAC buffer with the executed backdoor action, SAC with --critic-action executed, all at "
-                     "width 256 and equal learning rates, and SAC trained clean; 100k steps",
+                     "mode, DoSAC buffer with the executed backdoor action, SAC with --critic-action executed and "
+                     "iv, all at width 256 and equal learning rates, and SAC trained clean; 100k steps",
     "equal-hp": "Walker2d-v4 under the paper's iid std 1.0, evaluated clean, confounded and over Fig. 4's stds: SAC at "
                 "CleanRL's defaults, SAC at the paper's (512, lr 1e-3), DoSAC at its defaults; 100k steps",
     "bf16-parity": "--precision fp32 against bf16, trained clean: SAC (width 256) on Hopper-v4 and HalfCheetah-v4 at "
@@ -36,7 +36,7 @@ EXPERIMENTS = {
 LQ_ID = "ConfoundedLQ-v0"
 LQ_BUDGET = 12_000
 MUJOCO_BUDGET = 100_000
-LQ_FLAGS = ["--confounder", "ar1", "--confounder-std", "0.5", "--hidden-dim", "64", "--policy-lr", "1e-3",
+LQ_FLAGS = ["--confounder-std", "0.5", "--hidden-dim", "64", "--policy-lr", "1e-3",
             "--q-lr", "1e-3", "--learning-starts", "1000", "--eval-frequency", "2000", "--eval-episodes", "10"]
 
 
@@ -53,17 +53,22 @@ def lq_cells():
         "dosac_buffer_bdexec": ("dosac", ["--z-source", "buffer", "--backdoor-action", "executed"]),
         "sac_qexec": ("sac", ["--critic-action", "executed"]),
         "dosac_qexec": ("dosac", ["--critic-action", "executed"]),
+        "sac_qiv": ("sac", ["--critic-action", "iv"]),  # the executed action estimated, u hidden (instruments.py)
+        "dosac_qiv": ("dosac", ["--critic-action", "iv"]),
     }
-    settings = {  # label: (rho, gamma, methods)
-        "rho0.8_g0": ("0.8", "0", list(methods)),
-        "rho0_g0": ("0.0", "0", ["sac", "dosac", "sac_qexec"]),
-        "rho0.8_g0.9": ("0.8", "0.9", ["sac", "dosac", "dosac_buffer_bdexec", "sac_qexec"]),
+    ar1 = ["--confounder", "ar1", "--confounder-rho"]
+    settings = {  # label: (confounder flags, gamma, methods)
+        "rho0.8_g0": ([*ar1, "0.8"], "0", list(methods)),
+        "rho0_g0": ([*ar1, "0.0"], "0", ["sac", "dosac", "sac_qexec"]),
+        "rho0.8_g0.9": ([*ar1, "0.8"], "0.9", ["sac", "dosac", "dosac_buffer_bdexec", "sac_qexec"]),
+        "rho0.5_g0": ([*ar1, "0.5"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv"]),
+        "episodic_g0": (["--confounder", "episodic"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv"]),
     }
     cells = {}
-    for setting, (rho, gamma, names) in settings.items():
+    for setting, (confounder, gamma, names) in settings.items():
         for m in names:
             algo, flags = methods[m]
-            cells[f"{setting}_{m}"] = (LQ_ID, algo, [*LQ_FLAGS, "--confounder-rho", rho, "--gamma", gamma, *flags])
+            cells[f"{setting}_{m}"] = (LQ_ID, algo, [*LQ_FLAGS, *confounder, "--gamma", gamma, *flags])
     return cells
 
 
@@ -76,6 +81,7 @@ def mujoco_memory_cells():
             "dosac_buffer_bdexec": ("Hopper-v4", "dosac", [*same, *ar1, "--z-source", "buffer", "--backdoor-action",
                                                            "executed"]),
             "sac_qexec": ("Hopper-v4", "sac", [*same, *ar1, "--critic-action", "executed"]),
+            "sac_qiv": ("Hopper-v4", "sac", [*same, *ar1, "--critic-action", "iv"]),
             "sac_trained_clean": ("Hopper-v4", "sac", [*same, "--confounder", "none", "--eval-confounder", "ar1",
                                                        "--eval-confounder-rho", "0.8", "--eval-confounder-std", "0.5"])}
 

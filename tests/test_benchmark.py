@@ -183,11 +183,13 @@ def test_confounded_lq_experiment_cells(tmp_path):
     proc = sweep("--experiment", "confounded-lq", "--seeds", "1", "2", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[0] == "confounded-lq: 30 runs, 0 already done, 30 to run"
+    assert lines[0] == "confounded-lq: 54 runs, 0 already done, 54 to run"
     qexec = [line for line in lines if "--exp-name rho0.8_g0_sac_qexec " in line]
     assert len(qexec) == 2 and "sac_continuous_action.py --env-id ConfoundedLQ-v0" in qexec[0]
     assert "--critic-action executed" in qexec[0] and "--confounder-rho 0.8 --gamma 0" in qexec[0]
     assert all("--total-timesteps 12000" in line for line in lines[1:])
+    qiv = next(line for line in lines if "--exp-name episodic_g0_sac_qiv " in line)
+    assert "--confounder episodic --gamma 0 --critic-action iv" in qiv and "--confounder-rho" not in qiv
     picked = sweep("--experiment", "confounded-lq", "--cells", "rho0_g0_sac", "--seeds", "1", "--dry-run", cwd=tmp_path)
     assert picked.stdout.splitlines()[0] == "confounded-lq: 1 runs, 0 already done, 1 to run"
     bad = sweep("--experiment", "confounded-lq", "--cells", "rho9_sac", "--dry-run", cwd=tmp_path)
@@ -198,10 +200,11 @@ def test_mujoco_evidence_experiments_plan_their_cells(tmp_path):
     """Test that mujoco-memory (Hopper, ar1, equal widths and learning rates) and equal-hp (Walker2d, the paper's iid
     noise and Fig. 4 sweep, SAC at both hyper-parameter sets) plan their cells at 100k steps."""
     memory = sweep("--experiment", "mujoco-memory", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert memory[0] == "mujoco-memory: 5 runs, 0 already done, 5 to run"
+    assert memory[0] == "mujoco-memory: 6 runs, 0 already done, 6 to run"
     assert all("--env-id Hopper-v4" in line and "--total-timesteps 100000" in line and "--hidden-dim 256" in line
                for line in memory[1:])
-    assert sum("--confounder ar1 --confounder-rho 0.8" in line for line in memory[1:]) == 4
+    assert sum("--confounder ar1 --confounder-rho 0.8" in line for line in memory[1:]) == 5
+    assert "--critic-action iv" in next(line for line in memory if "--exp-name sac_qiv " in line)
     assert "--critic-action executed" in next(line for line in memory if "--exp-name sac_qexec " in line)
     equal = sweep("--experiment", "equal-hp", "--seeds", "1", "2", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert equal[0] == "equal-hp: 6 runs, 0 already done, 6 to run"
