@@ -96,6 +96,10 @@ def contenders(args):
                 out[f"dosac {hidden} K={k} {precision}"] = ours_command(
                     "dosac_continuous_action.py",
                     [*same, "--hidden-dim", str(hidden), "--n-pseudo-past", str(k), "--precision", precision])
+        if args.iv:  # the per-step moments, the refits and the per-batch estimate of --critic-action iv
+            out[f"sac 256 {precision} iv"] = ours_command(
+                "sac_continuous_action.py", [*same, "--hidden-dim", "256", "--precision", precision,
+                                             "--critic-action", "iv"])
         if args.compile:  # compile time falls in both runs of the subtraction, so it cancels
             out[f"sac 256 {precision} compile"] = ours_command(
                 "sac_continuous_action.py", [*same, "--hidden-dim", "256", "--precision", precision, "--compile"])
@@ -115,6 +119,7 @@ def main():
     p.add_argument("--dosac-ks", nargs="+", type=int, default=[0, 4], help="DoSAC's --n-pseudo-past values")
     p.add_argument("--only", nargs="+", help="run these contenders only (names as printed)")
     p.add_argument("--compile", action="store_true", help="also our SAC with --compile, in each precision")
+    p.add_argument("--iv", action="store_true", help="also our SAC with --critic-action iv, in each precision")
     p.add_argument("--cuda", action="store_true")
     p.add_argument("--no-sb3", action="store_true", help="skip SB3 (no install)")
     args = p.parse_args()
@@ -139,6 +144,9 @@ def main():
     print()
     for precision in args.precisions:
         sac = med.get(f"sac 256 {precision}")
+        if sac and med.get(f"sac 256 {precision} iv"):
+            print(f"SAC with --critic-action iv / SAC time per update, {precision}: "
+                  f"{sac / med[f'sac 256 {precision} iv']:.2f}x")
         for hidden in args.dosac_widths:
             k0, k4 = med.get(f"dosac {hidden} K=0 {precision}"), med.get(f"dosac {hidden} K=4 {precision}")
             if sac and k0 and hidden == 256:
