@@ -5,26 +5,16 @@ import torch
 
 import confounding
 import instruments
+from benchmark import iv_fit
 from conftest import read_summary, run_script
 from test_checkpoint import EXIT_INTERRUPTED, interrupt, numbers
 
 
 def lq_rollout(confounder, steps, seed=0, lags=1):
-    """A tanh-squashed linear policy a = 3 tanh(-0.5 s + 0.4 d), d ~ N(0, 1) its draw, on ConfoundedLQ-v0: the
-    module fed as the scripts feed it; returns it and the (s, a, s', executed a + u) rows."""
-    env = confounding.make(confounding.LQ_ID, confounder)
-    rng = np.random.default_rng(seed)
-    iv = instruments.ExecutedActionIV(1, 1, 1, lags)
-    obs, _ = env.reset(seed=seed)
-    rows = []
-    for _ in range(steps):
-        d = rng.normal(size=1)
-        a = (3.0 * np.tanh(-0.5 * obs + 0.4 * d)).astype(np.float32)
-        next_obs, _, term, trunc, info = env.step(a)
-        iv.observe(obs[None], a[None], next_obs[None], d[None], [term or trunc])
-        rows.append((obs[0], a[0], next_obs[0], info["executed_action"][0]))
-        obs = next_obs if not (term or trunc) else env.reset()[0]
-    return iv, torch.tensor(np.array(rows), dtype=torch.float32)
+    """benchmark/iv_fit.py's rollout on ConfoundedLQ-v0 (a = 3 tanh(-0.5 s + 0.4 d), d ~ N(0, 1) its draw): the fitted
+    module and the (s, a, s', executed a + u) columns."""
+    iv, rows = iv_fit.rollout(confounding.LQ_ID, confounder, steps, seed, lags)
+    return iv, torch.cat(rows, 1)
 
 
 @pytest.mark.parametrize("confounder", [confounding.Confounder("ar1", std=0.5, rho=0.8),
@@ -35,7 +25,7 @@ def test_two_stage_least_squares_recovers_the_dynamics_and_the_executed_action(c
     estimate a + B^+ (s' - theta' (s, a, 1)) is a + u to within a tenth of u's spread (episodic: the intercept's
     error is about sigma / sqrt(episodes))."""
     iv, rows = lq_rollout(confounder, 20000)
-    assert iv.fit()
+    assert iv.fitted
     x = np.c_[rows[:, :2].numpy(), np.ones(len(rows))]
     ols = np.linalg.lstsq(x, rows[:, 2].numpy(), rcond=None)[0]
     assert ols[0] > 1.1  # the confounded slope
@@ -66,12 +56,22 @@ def test_executed_is_nominal_before_a_fit_and_clipped_to_its_bounds_after():
     a = torch.tensor([[0.4]])
     assert not iv.fit() and torch.equal(iv.executed(a, a, a), a)
     fitted, rows = lq_rollout(confounding.Confounder("ar1", std=0.5, rho=0.8), 5000)
-    fitted.fit()
     iv.load_state_dict(fitted.state_dict())
     est = iv.executed(rows[:, :1], rows[:, 1:2], rows[:, 2:3])
     assert float(est.max()) == 0.5 and float(est.min()) == -0.5
     unclipped = fitted.executed(rows[:, :1], rows[:, 1:2], rows[:, 2:3])
     torch.testing.assert_close(est, unclipped.clamp(-0.5, 0.5))
+
+
+def test_fit_quality_on_hopper_is_measured_against_the_executed_action():
+    """Test that benchmark/iv_fit.py's figures compare the estimate and the nominal action with the executed one on
+    a wrapped MuJoCo env (clipped to its box), and that the estimate carries u's sign (corr > 0 in every dim)."""
+    iv, rows = iv_fit.rollout("Hopper-v4", confounding.Confounder("ar1", std=0.5, rho=0.8), 3000)
+    q = iv_fit.fit_quality(iv, *rows)
+    assert iv.lags == 5 and len(q["corr_u"]) == 3 and all(c > 0 for c in q["corr_u"])
+    nominal_error = float((rows[1] - rows[3]).pow(2).mean().sqrt())
+    assert q["rmse_nominal"] == pytest.approx(nominal_error) and 0 < q["rmse_estimate"]
+    assert float(iv.executed(*rows[:3]).abs().max()) <= 1.0
 
 
 def test_default_lags_meet_the_order_condition():
