@@ -225,12 +225,14 @@ def test_updates_per_second_subtracts_the_short_run(capsys):
 
 def test_speed_benchmark_measures_updates_per_second(tmp_path):
     """Test that benchmark/speed.py times U updates by the subtraction of two whole runs and prints a row per
-    contender and precision, with bf16 / fp32."""
+    contender and precision, with bf16 / fp32, and the cost of --critic-action iv."""
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "speed.py"), "--env-id", "Pendulum-v1", "--warmup",
-                          "300", "--updates", "300", "--repeats", "1", "--no-sb3", "--only", "sac 256 fp32",
-                          "sac 256 bf16"], capture_output=True, text=True, check=True, cwd=tmp_path).stdout
+                          "300", "--updates", "300", "--repeats", "1", "--no-sb3", "--iv", "--only", "sac 256 fp32",
+                          "sac 256 bf16", "sac 256 fp32 iv"], capture_output=True, text=True, check=True,
+                         cwd=tmp_path).stdout
     rows = {line.split("|")[1].strip(): line.split("|") for line in out.splitlines() if line.startswith("| sac")}
-    assert set(rows) == {"sac 256 fp32", "sac 256 bf16"}
+    assert set(rows) == {"sac 256 fp32", "sac 256 bf16", "sac 256 fp32 iv"}
+    assert "SAC with --critic-action iv / SAC time per update, fp32: " in out
     assert all(float(r[2]) > 0 for r in rows.values())
     assert rows["sac 256 bf16"][5].strip().endswith("x")
     assert "load average" in out
