@@ -3,8 +3,9 @@
 ``Checkpointer`` writes ``runs/{run_name}/checkpoint.pt`` atomically with a size and CRC-32 beside it, every
 ``--checkpoint-frequency`` steps and on SIGTERM / SIGINT (then the script exits with ``EXIT_INTERRUPTED``, 75); a
 rerun of the same command resumes exactly where it was (networks, optimizers, replay buffer, RNG states, the envs'
-simulator state), refuses a checkpoint written with other flags, and falls back to the previous checkpoint when the
-latest is damaged. The SLURM template of ``benchmark/`` requeues on exit 75.
+simulator state), refuses a checkpoint written with other flags (a flag added to the script since it was written
+agrees at its default), and falls back to the previous checkpoint when the latest is damaged. The SLURM template
+of ``benchmark/`` requeues on exit 75.
 """
 
 from __future__ import annotations
@@ -241,11 +242,15 @@ class Checkpointer:
             if meta["format"] != CHECKPOINT_FORMAT or meta["script"] != self.script:
                 fail(f"{path} was written by {meta['script']} (format {meta['format']}), not by {self.script} "
                       f"(format {CHECKPOINT_FORMAT}); use another --run-name or --no-resume")
-            ours = self._flags()
-            changed = sorted(k for k in set(ours) | set(meta["flags"]) if ours.get(k) != meta["flags"].get(k))
+            ours, theirs = self._flags(), meta["flags"]
+            # a flag the script gained after the checkpoint was written agrees with it at its default (new flags
+            # default to the behaviour before them)
+            defaults = {f.name: f.default for f in dataclasses.fields(self.args)}
+            changed = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k)
+                             and not (k not in theirs and k in defaults and ours[k] == defaults[k]))
             if changed:
                 k = changed[0]
-                fail(f"{path} was written with other flags (--{k.replace('_', '-')} {meta['flags'].get(k)!r}, "
+                fail(f"{path} was written with other flags (--{k.replace('_', '-')} {theirs.get(k)!r}, "
                       f"not {ours.get(k)!r}{f' and {len(changed) - 1} more' if len(changed) > 1 else ''}); "
                       "use the same flags, another --run-name, or --no-resume")
             print(f"resuming from {path} at step {meta['global_step']}", file=sys.stderr)

@@ -1,5 +1,6 @@
 """Long runs survive interruption: SIGTERM mid-run checkpoints and exits 75, a rerun resumes to the same numbers as an
 uninterrupted run; damaged checkpoints are detected; other flags are refused; a killed sweep resumes its runs."""
+import dataclasses
 import json
 import os
 import shutil
@@ -10,6 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+import checkpoints
 
 from conftest import ROOT, TINY_FLAGS, read_summary, run_script
 from test_benchmark import SWEEP, sweep
@@ -131,6 +134,38 @@ def test_checkpoint_of_other_flags_is_refused(tmp_path):
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(errors) == 1 and "other flags (--hidden-dim 32, not 64)" in errors[0]
+
+
+@dataclasses.dataclass
+class OldArgs:
+    checkpoint_frequency: int = 0
+    resume: bool = True
+    hidden_dim: int = 32
+
+
+@dataclasses.dataclass
+class NewArgs(OldArgs):
+    iv_lags: int = 0  # a flag added after the checkpoint was written
+
+
+def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, capsys):
+    """Test that a checkpoint written before a script gained a flag resumes when the flag has its default (the old
+    behaviour), and is refused when it has another value, or when a flag the checkpoint has is gone."""
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        run_dir = str(tmp_path / "run")
+        checkpoints.Checkpointer(run_dir, OldArgs(), "sac_continuous_action.py").save({"x": 1}, 10)
+        assert checkpoints.Checkpointer(run_dir, NewArgs(), "sac_continuous_action.py").load() == {"x": 1}
+        with pytest.raises(SystemExit) as refused:
+            checkpoints.Checkpointer(run_dir, NewArgs(iv_lags=3), "sac_continuous_action.py").load()
+        assert refused.value.code == 2 and "other flags (--iv-lags None, not 3)" in capsys.readouterr().err
+        checkpoints.Checkpointer(run_dir, NewArgs(), "sac_continuous_action.py").save({"x": 2}, 20)
+        with pytest.raises(SystemExit):
+            checkpoints.Checkpointer(run_dir, OldArgs(), "sac_continuous_action.py").load()
+        assert "other flags (--iv-lags 0, not None)" in capsys.readouterr().err
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def test_killed_sweep_resumes_its_runs(tmp_path):
