@@ -210,6 +210,9 @@ def _check_args(args) -> None:
         raise UsageError(f"--precision must be one of fp32, bf16, got {args.precision!r}")
     if getattr(args, "critic_action", "nominal") not in ("nominal", "executed", "iv"):
         raise UsageError(f"--critic-action must be one of nominal, executed, iv, got {args.critic_action!r}")
+    if getattr(args, "critic_action", "nominal") == "iv" and not hasattr(args, "iv_lags"):
+        raise UsageError("--critic-action iv is implemented in sac_continuous_action.py and dosac_continuous_action.py "
+                         "only; here use nominal or executed")
     if getattr(args, "iv_lags", 0) < 0 or getattr(args, "iv_frequency", 1) < 1:
         raise UsageError(f"--iv-lags must be >= 0 and --iv-frequency >= 1, got {args.iv_lags}, {args.iv_frequency}")
     if args.eval_frequency < 0:

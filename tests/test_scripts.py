@@ -125,6 +125,8 @@ CASES += [("dosac_continuous_action.py", *case) for case in DOSAC_BAD_INPUT]
 CASES += [(script, *case) for script in ON_POLICY for case in ON_POLICY_BAD_INPUT]
 CASES += [("rpo_continuous_action.py", ["--rpo-alpha", "-0.1"], "--rpo-alpha must be >= 0.0")]
 CASES += [("ace_continuous_action.py", ["--causal-method", "pc"], "--causal-method must be one of directlingam, sink_lasso")]
+CASES += [(script, ["--critic-action", "iv"], "--critic-action iv is implemented in sac_continuous_action.py")
+          for script in ("td3_continuous_action.py", "ddpg_continuous_action.py", "ace_continuous_action.py")]
 PRECISION = ("sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
              "ddpg_continuous_action.py", "ace_continuous_action.py")
 CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16") for script in PRECISION]
