@@ -473,7 +473,7 @@ if __name__ == "__main__":
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
     iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
-        args.env_id, confounder, envs.single_action_space)) if args.critic_action == "iv" else None
+        args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
     low, high = envs.single_action_space.low, envs.single_action_space.high
     action_bias, action_scale = (high + low) / 2.0, (high - low) / 2.0  # z holds actions in [-1, 1] units
     K = args.n_pseudo_past
@@ -517,14 +517,13 @@ if __name__ == "__main__":
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
             actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
-            draws = (actions - action_bias) / action_scale  # in [-1, 1]
         else:
             with torch.no_grad():
                 b = torch.Tensor(obs).to(device)
                 z = sample_z(args.z_source, reconstructor, rb, b, 1)[0]
                 eps = torch.randn(envs.num_envs, act_dim, device=device)  # the draw behind the action
                 actions, _, _ = actor.get_action(b, z, eps=eps)  # Alg. 1
-            actions, draws = actions.cpu().numpy(), eps.cpu().numpy()
+            actions = actions.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -543,6 +542,8 @@ if __name__ == "__main__":
         critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
         rb.add(obs, real_next_obs, critic_actions, rewards, terminations, prev_obs, prev_actions, has_prev)
         if iv is not None:  # --critic-action iv: this step's 2SLS moments, its exploration draws the instruments
+            draws = eps.cpu().numpy() if global_step >= args.learning_starts else (  # random: the action in [-1, 1]
+                actions - action_bias) / action_scale
             iv.observe(obs, actions, real_next_obs, draws, terminations | truncations)
             if not iv.fitted or (global_step + args.num_envs) // args.iv_frequency > global_step // args.iv_frequency:
                 iv.fit()

@@ -208,9 +208,10 @@ def _check_args(args) -> None:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if getattr(args, "precision", "fp32") not in ("fp32", "bf16"):
         raise UsageError(f"--precision must be one of fp32, bf16, got {args.precision!r}")
-    if getattr(args, "critic_action", "nominal") not in ("nominal", "executed", "iv"):
-        raise UsageError(f"--critic-action must be one of nominal, executed, iv, got {args.critic_action!r}")
-    if getattr(args, "critic_action", "nominal") == "iv" and not hasattr(args, "iv_lags"):
+    critic_action = getattr(args, "critic_action", "nominal")
+    if critic_action not in ("nominal", "executed", "iv"):
+        raise UsageError(f"--critic-action must be one of nominal, executed, iv, got {critic_action!r}")
+    if critic_action == "iv" and not hasattr(args, "iv_lags"):
         raise UsageError("--critic-action iv is implemented in sac_continuous_action.py and dosac_continuous_action.py "
                          "only; here use nominal or executed")
     if getattr(args, "iv_lags", 0) < 0 or getattr(args, "iv_frequency", 1) < 1:
@@ -368,15 +369,18 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
     beta, sigma, rho = lq.beta, lq.sigma, lq.rho
     out = lq_gains(policy, critic, envs) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
     k_hat = out["k_hat"]
-    cases = {"clean": Confounder("none"), "rho": Confounder("ar1", std=sigma, rho=rho),
-             "minus_rho": Confounder("ar1", std=sigma, rho=-rho)} if abs(rho) < 1 else {
-        "clean": Confounder("none"), "rho": Confounder("episodic", std=sigma)}  # rho 1: episodic, no -rho twin
-    out["eval"]["minus_rho"] = {"mean": float("nan"), "std": float("nan"), "closed_form": float("nan")}
-    for name, confounder in cases.items():
+    cases = {"clean": (Confounder("none"), 0.0)}  # name: (confounder, its rho in the closed form)
+    if rho == 1.0:  # the episodic bias: no -rho twin
+        cases["rho"] = (Confounder("episodic", std=sigma), rho)
+        out["eval"]["minus_rho"] = {"mean": float("nan"), "std": float("nan"), "closed_form": float("nan")}
+    else:
+        cases |= {"rho": (Confounder("ar1", std=sigma, rho=rho), rho),
+                  "minus_rho": (Confounder("ar1", std=sigma, rho=-rho), -rho)}
+    for name, (confounder, case_rho) in cases.items():
         result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
         try:
-            closed = lq_return(k_hat, 1.0 if confounder.kind == "episodic" else confounder.rho, beta,
-                               confounder.std if confounder.kind != "none" else 0.0, lq.sigma_w)
+            closed = lq_return(k_hat, case_rho, beta, confounder.std if confounder.kind != "none" else 0.0,
+                               lq.sigma_w)
         except ValueError:
             closed = float("nan")
         out["eval"][name] = {"mean": result["mean"], "std": result["std"], "closed_form": closed}

@@ -41,11 +41,13 @@ class ExecutedActionIV:
     """Two-stage least squares of s' on (s, a, 1) with the exploration draws as instruments, and the executed-action
     estimate it implies. ``observe`` each vector step, ``fit`` now and then, ``executed`` on replay batches."""
 
-    def __init__(self, obs_dim, act_dim, num_envs, lags=0, low=None, high=None):
-        self.obs_dim, self.act_dim = obs_dim, act_dim
+    def __init__(self, obs_dim, act_dim, num_envs, lags=0, low=None, high=None, device="cpu"):
+        """low, high: the box the executed action stays within (None: unbounded); device: where the replay batches
+        are (the fit is placed there once per refit)."""
+        self.obs_dim, self.act_dim, self.device = obs_dim, act_dim, device
         self.lags = lags or default_lags(obs_dim, act_dim)
-        self.low = torch.as_tensor(np.asarray(low, dtype=np.float32)) if low is not None else None
-        self.high = torch.as_tensor(np.asarray(high, dtype=np.float32)) if high is not None else None
+        self.low = torch.as_tensor(np.asarray(low, dtype=np.float32), device=device) if low is not None else None
+        self.high = torch.as_tensor(np.asarray(high, dtype=np.float32), device=device) if high is not None else None
         self.history = np.zeros((num_envs, self.lags + 1, act_dim))  # d_t, d_{t-1}, ..., d_{t-L} of each env
         nz, nx = (self.lags + 1) * act_dim + 1, obs_dim + act_dim + 1
         self.zz, self.zx, self.zy = np.zeros((nz, nz)), np.zeros((nz, nx)), np.zeros((nz, obs_dim))
@@ -81,30 +83,29 @@ class ExecutedActionIV:
         pi = np.linalg.lstsq(self.zz, self.zx, rcond=None)[0]
         theta = np.linalg.lstsq(pi.T @ self.zz @ pi, pi.T @ self.zy, rcond=None)[0]
         b = theta[self.obs_dim: self.obs_dim + self.act_dim].T  # (obs_dim, act_dim): ds' / da
-        self.theta = torch.as_tensor(theta, dtype=torch.float32)
-        self.b_pinv = torch.as_tensor(np.linalg.pinv(b).T, dtype=torch.float32)
+        self.theta = torch.as_tensor(theta, dtype=torch.float32, device=self.device)
+        self.b_pinv = torch.as_tensor(np.linalg.pinv(b).T, dtype=torch.float32, device=self.device)
         return True
 
     @property
     def action_matrix(self) -> np.ndarray | None:
         """The fitted B = ds'/da (obs_dim, act_dim), None before the first fit."""
-        return None if self.theta is None else self.theta[self.obs_dim: self.obs_dim + self.act_dim].T.numpy()
+        return None if self.theta is None else self.theta[self.obs_dim: self.obs_dim + self.act_dim].T.cpu().numpy()
 
     @property
     def state_matrix(self) -> np.ndarray | None:
         """The fitted ds'/ds (obs_dim, obs_dim), None before the first fit."""
-        return None if self.theta is None else self.theta[: self.obs_dim].T.numpy()
+        return None if self.theta is None else self.theta[: self.obs_dim].T.cpu().numpy()
 
     def executed(self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         """The executed-action estimate a + B^+ (s' - theta' (s, a, 1)) of a batch, clipped to the action box; the
         nominal actions themselves before the first fit."""
         if self.theta is None:
             return actions
-        theta, b_pinv = self.theta.to(obs.device), self.b_pinv.to(obs.device)
         x = torch.cat([obs, actions, torch.ones_like(actions[:, :1])], 1)
-        estimate = actions + (next_obs - x @ theta) @ b_pinv
+        estimate = actions + (next_obs - x @ self.theta) @ self.b_pinv
         if self.low is not None:
-            estimate = torch.clamp(estimate, self.low.to(obs.device), self.high.to(obs.device))
+            estimate = torch.clamp(estimate, self.low, self.high)
         return estimate
 
     def state_dict(self) -> dict:

@@ -333,7 +333,7 @@ if __name__ == "__main__":
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
     iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
-        args.env_id, confounder, envs.single_action_space)) if args.critic_action == "iv" else None
+        args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
 
     @torch.no_grad()
     def policy(x):  # the deterministic action tanh(mean), used by every evaluation
@@ -370,12 +370,11 @@ if __name__ == "__main__":
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
             actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
-            draws = (actions - actor.action_bias.cpu().numpy()) / actor.action_scale.cpu().numpy()  # in [-1, 1]
         else:
             with torch.no_grad():
                 eps = torch.randn(envs.num_envs, act_dim, device=device)  # the draw behind the action
                 actions, _, _ = actor.get_action(torch.Tensor(obs).to(device), eps)
-            actions, draws = actions.cpu().numpy(), eps.cpu().numpy()
+            actions = actions.cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and log data.
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -394,6 +393,8 @@ if __name__ == "__main__":
         critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
         rb.add(obs, real_next_obs, critic_actions, rewards, terminations)
         if iv is not None:  # --critic-action iv: this step's 2SLS moments, its exploration draws the instruments
+            draws = eps.cpu().numpy() if global_step >= args.learning_starts else (  # random: the action in [-1, 1]
+                actions - actor.action_bias.cpu().numpy()) / actor.action_scale.cpu().numpy()
             iv.observe(obs, actions, real_next_obs, draws, terminations | truncations)
             if not iv.fitted or (global_step + args.num_envs) // args.iv_frequency > global_step // args.iv_frequency:
                 iv.fit()
