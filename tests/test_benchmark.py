@@ -238,6 +238,17 @@ def test_speed_benchmark_measures_updates_per_second(tmp_path):
     assert "load average" in out
 
 
+def test_update_overheads_times_each_variant_in_its_own_process():
+    """Test that benchmark/update_overheads.py runs every variant's update (the scripts' own in fp32 and bf16, and
+    the two prototypes) and prints a row per width and variant, each paired against bf16 autocast."""
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "update_overheads.py"), "--widths", "16",
+                          "--updates", "3", "--repeats", "1"], capture_output=True, text=True, check=True).stdout
+    rows = {line.split("|")[2].strip(): line.split("|") for line in out.splitlines() if line.startswith("| 16 ")}
+    assert set(rows) == {"fp32", "bf16", "bf16_twin", "bf16_master"}
+    assert all(float(r[3]) > 0 for r in rows.values())
+    assert rows["bf16"][5].strip() == "1.00x [1.00 - 1.00]"
+
+
 def test_bf16_parity_experiment_pairs_precisions_with_budgets_of_their_own(tmp_path):
     """Test that bf16-parity plans each cell in fp32 and bf16 side by side, clean, at the cell's own budget (SAC 50k,
     DoSAC 30k) unless --total-timesteps says otherwise."""
