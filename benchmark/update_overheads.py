@@ -6,6 +6,7 @@ two prototypes of cheaper bf16 updates that the scripts do not use:
 
 - bf16_twin: both critics as one batched matmul per layer (torch.baddbmm over stacked weights), autocast as the
   scripts'; the twin critics' forward and backward then issue half the ops.
+- bf16_compile (on request): the scripts' bf16 update with its losses under torch.compile, as --compile does.
 - bf16_master: no autocast; the hidden layers' weights are bf16 parameters, the optimizers step fp32 master copies
   (Polyak targets too) and copy them back once per step, so no weight is cast in a forward nor its grad in a backward.
 
@@ -24,6 +25,7 @@ import types
 from pathlib import Path
 
 VARIANTS = ["fp32", "bf16", "bf16_twin", "bf16_master"]
+COMPILED = "bf16_compile"  # on request (--variants): the scripts' bf16 losses under torch.compile (--compile)
 OBS_DIM, ACT_DIM, BATCH = 11, 3, 256  # Hopper-v4
 
 
@@ -50,7 +52,9 @@ def update_step(width, variant):
         for p in params:
             p.requires_grad_(not frozen)
 
-    if variant in ("fp32", "bf16"):  # the script's own update
+    if variant in ("fp32", "bf16", COMPILED):  # the script's own update
+        if variant == COMPILED:
+            sac.critic_loss, sac.actor_loss_fn = torch.compile(sac.critic_loss), torch.compile(sac.actor_loss_fn)
         actor = sac.Actor(env, width)
         qf1, qf2, qf1_target, qf2_target = (sac.SoftQNetwork(env, width) for _ in range(4))
         q_params, q_target_params = [*qf1.parameters(), *qf2.parameters()], [*qf1_target.parameters(),
@@ -186,7 +190,7 @@ def one(width, variant, updates):
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--widths", nargs="+", type=int, default=[16, 256, 512])
-    p.add_argument("--variants", nargs="+", default=VARIANTS, choices=VARIANTS)
+    p.add_argument("--variants", nargs="+", default=VARIANTS, choices=[*VARIANTS, COMPILED])
     p.add_argument("--updates", type=int, default=300, help="timed updates per process")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--one", nargs=2, metavar=("WIDTH", "VARIANT"), help=argparse.SUPPRESS)
