@@ -247,7 +247,7 @@ def table(table_cells, methods, envs, render):
     return lines
 
 
-def markdown(table_cells, folder, commands=()):
+def markdown(table_cells, folder, commands=(), baselines=("sac",)):
     methods = sorted({m for m, _ in table_cells})
     envs = sorted({e for _, e in table_cells})
     star = lambda c: " *" if len(c["seeds"]) < 2 else ""  # noqa: E731
@@ -264,7 +264,8 @@ def markdown(table_cells, folder, commands=()):
         lines += table(table_cells, methods, envs,
                        lambda c: f"{c[name]['iqm']:.1f} [{c[name]['iqm_ci'][0]:.1f}, {c[name]['iqm_ci'][1]:.1f}]")
         lines.append("")
-    lines += improvement_markdown(table_cells)
+    for baseline in baselines:
+        lines += improvement_markdown(table_cells, baseline)
     lines += parity_markdown(table_cells)
     lines += lq_markdown(table_cells)
     lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",
@@ -393,6 +394,8 @@ def main(argv=None):
     p.add_argument("--no-plots", action="store_true", help="tables only (no matplotlib needed)")
     p.add_argument("--command", action="append", default=[], help="a command that produced the runs, printed at the "
                    "top of the report (repeatable)")
+    p.add_argument("--baseline", action="append", default=[], help="a method that the others' probability of "
+                   "improvement is computed against (repeatable; default sac)")
     args = p.parse_args(argv)
     runs = load_runs(args.runs)
     if not runs:
@@ -401,7 +404,7 @@ def main(argv=None):
     out = Path(args.out or Path(args.runs) / "report")
     out.mkdir(parents=True, exist_ok=True)
     table_cells = cells(runs)
-    (out / "report.md").write_text(markdown(table_cells, args.runs, args.command))
+    (out / "report.md").write_text(markdown(table_cells, args.runs, args.command, args.baseline or ["sac"]))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
     written = [] if args.no_plots else plots(runs, out)
     print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")

@@ -72,6 +72,23 @@ def test_local_sweep_then_report(tiny_sweep):
     check_report_matches_runs(cwd, "tiny")
 
 
+def test_report_computes_improvement_over_each_baseline_asked(tiny_sweep, tmp_path):
+    """Test that --baseline (repeatable) gives a probability-of-improvement table against each method named, the
+    baseline itself left out of its own table, and P(X > Y) + P(Y > X) = 1 for the pair."""
+    cwd = tiny_sweep[0]
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "runs/tiny", "--out", str(tmp_path),
+                           "--no-plots", "--baseline", "td3", "--baseline", "sac"], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    md = (tmp_path / "report.md").read_text()
+    p = {}
+    for baseline, other in (("td3", "sac"), ("sac", "td3")):
+        section = md.split(f"## Probability of improvement over {baseline}, evaluation clean")[1].split("##")[0]
+        assert f"| {baseline} |" not in section
+        p[other] = float(section.split(f"| {other} | Pendulum-v1 | ")[1].split()[0])
+    assert p["sac"] + p["td3"] == pytest.approx(1.0, abs=0.01)
+
+
 def test_cells_with_one_seed_are_marked(tiny_sweep, tmp_path):
     """Test that a cell resting on fewer than 2 seeds is marked * and has no standard error."""
     shutil.copytree(tiny_sweep[0] / "runs" / "tiny" / "Pendulum-v1__sac__1", tmp_path / "one" / "run")
