@@ -230,13 +230,15 @@ def test_mujoco_evidence_experiments_plan_their_cells(tmp_path):
 
 
 def test_updates_per_second_subtracts_the_short_run(capsys):
-    """Test that updates/s is U over the extra wall time of the W + U run, on stand-in processes that sleep 4 ms per
-    step (startup cancels: 250/s); and that a W + U run no longer than the W run gives NaN and a warning."""
-    def sleeper(ms):
-        return lambda args, total, starts: [sys.executable, "-c", f"import time; time.sleep({total} * {ms} / 1000)"]
+    """Test that updates/s is U over the extra wall time of the W + U run, on stand-in processes that sleep 10 ms per
+    step (startup cancels: 100/s); and that a W + U run shorter than the W run (a stand-in that sleeps 0.8 s less
+    for its extra steps, well beyond start-up jitter) gives NaN and a warning."""
+    def sleeper(ms, base=0.0):
+        return lambda args, total, starts: [sys.executable, "-c",
+                                            f"import time; time.sleep({base} + {total} * {ms} / 1000)"]
     args = speed_py.argparse.Namespace(warmup=50, updates=150)
-    assert speed_py.updates_per_second(sleeper(4), args) == pytest.approx(250, rel=0.25)
-    assert speed_py.math.isnan(speed_py.updates_per_second(sleeper(0), args))
+    assert speed_py.updates_per_second(sleeper(10), args) == pytest.approx(100, rel=0.25)
+    assert speed_py.math.isnan(speed_py.updates_per_second(sleeper(-5.4, base=1.1), args))
     assert "U too small to measure" in capsys.readouterr().err
 
 
