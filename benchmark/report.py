@@ -84,7 +84,8 @@ def improvement(x, y, reps=REPS, seed=0):
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=reps,
                                                random_state=np.random.RandomState(seed))
-    return float(point["x,y"]), float(ci["x,y"][0]), float(ci["x,y"][1])
+    ci = np.ravel(ci["x,y"])  # rliable returns (1,)-shaped arrays for one task
+    return np.ravel(point["x,y"]).item(), ci[0].item(), ci[1].item()
 
 
 def paired_difference(x, y, reps=REPS, seed=0):
