@@ -2,6 +2,11 @@
 under RUNS and writes report.md, report.json and PNG plots.
 
     python benchmark/report.py runs/paper-confounded            # -> runs/paper-confounded/report/
+    python benchmark/report.py runs/equal-hp results/equal_hp/runs --out results/equal_hp --keep-runs
+
+The second form adds the runs kept by an earlier report (--keep-runs copies what the report reads of each run, a few
+hundred kB, into OUT/runs), so that a sweep spread over several machines or sessions, each with an empty runs/, is
+reported whole; `cp -r results/equal_hp/runs/. runs/` also lets the sweep skip them.
 
 Tables: method x env, mean +- standard error over seeds of each run's mean evaluation return, clean and confounded
 (paper Tables 1-2 or the appendix tables, by how the runs were trained); the interquartile mean over seeds with a
@@ -12,6 +17,7 @@ return, periodic clean and confounded evaluation: paper Fig. 3) and the sensitiv
 """
 import argparse
 import json
+import shutil
 import sys
 import warnings
 from collections import defaultdict
@@ -27,14 +33,32 @@ def method_name(summary):
     return summary["args"]["exp_name"].removesuffix("_continuous_action")
 
 
-def load_runs(folder):
-    runs = []
-    for path in sorted(Path(folder).rglob("summary.json")):
-        summary = json.loads(path.read_text())
-        if "eval" in summary:
-            runs.append({"dir": path.parent, "method": method_name(summary), "env": summary["args"]["env_id"],
-                         "seed": summary["args"]["seed"], "summary": summary})
+def load_runs(*folders):
+    """The finished runs (summary.json with an eval) under the folders; a run found again (the same method, env and
+    seed: a kept copy of one still in runs/) is taken from the first folder that has it."""
+    runs, seen = [], set()
+    for folder in folders:
+        for path in sorted(Path(folder).rglob("summary.json")):
+            summary = json.loads(path.read_text())
+            run = {"dir": path.parent, "method": method_name(summary), "env": summary["args"]["env_id"],
+                   "seed": summary["args"]["seed"], "summary": summary}
+            if "eval" in summary and (key := (run["method"], run["env"], run["seed"])) not in seen:
+                seen.add(key)
+                runs.append(run)
     return runs
+
+
+def keep_runs(runs, dest):
+    """Copies each run's summary.json and TensorBoard events (kilobytes; its checkpoints are gone once it finished)
+    to dest/RUN_NAME: what the report reads, so that it can be rebuilt, and the sweep resumed, where runs/ is lost
+    (cp -r dest/. runs/ brings the runs back as done)."""
+    for run in runs:
+        target = Path(dest) / run["summary"]["args"]["run_name"]
+        if target.resolve() == run["dir"].resolve():
+            continue
+        target.mkdir(parents=True, exist_ok=True)
+        for f in [run["dir"] / "summary.json", *run["dir"].glob("events.out.tfevents.*")]:
+            shutil.copy2(f, target / f.name)
 
 
 def mean_se(values):
@@ -390,24 +414,29 @@ def plots(runs, out):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", help="a folder holding run folders with summary.json (searched recursively)")
-    p.add_argument("--out", default=None, help="where to write (default RUNS/report)")
+    p.add_argument("runs", nargs="+", help="folders holding run folders with summary.json (searched recursively); "
+                   "a run in several is taken from the first")
+    p.add_argument("--out", default=None, help="where to write (default RUNS/report, of the first folder)")
+    p.add_argument("--keep-runs", action="store_true", help="also copy what the report read of each run (summary.json "
+                   "and events) to OUT/runs/RUN_NAME; pass OUT/runs again to a later report to include them")
     p.add_argument("--no-plots", action="store_true", help="tables only (no matplotlib needed)")
     p.add_argument("--command", action="append", default=[], help="a command that produced the runs, printed at the "
                    "top of the report (repeatable)")
     p.add_argument("--baseline", action="append", default=[], help="a method that the others' probability of "
                    "improvement is computed against (repeatable; default sac)")
     args = p.parse_args(argv)
-    runs = load_runs(args.runs)
+    runs = load_runs(*args.runs)
     if not runs:
-        print(f"error: no finished run (summary.json with eval) under {args.runs}", file=sys.stderr)
+        print(f"error: no finished run (summary.json with eval) under {' '.join(args.runs)}", file=sys.stderr)
         return 2
-    out = Path(args.out or Path(args.runs) / "report")
+    out = Path(args.out or Path(args.runs[0]) / "report")
     out.mkdir(parents=True, exist_ok=True)
     table_cells = cells(runs)
-    (out / "report.md").write_text(markdown(table_cells, args.runs, args.command, args.baseline or ["sac"]))
+    (out / "report.md").write_text(markdown(table_cells, " ".join(args.runs), args.command, args.baseline or ["sac"]))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
     written = [] if args.no_plots else plots(runs, out)
+    if args.keep_runs:
+        keep_runs(runs, out / "runs")
     print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")
     return 0
 

@@ -7,6 +7,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import slurm_cluster
@@ -87,6 +88,34 @@ def test_report_computes_improvement_over_each_baseline_asked(tiny_sweep, tmp_pa
         assert f"| {baseline} |" not in section
         p[other] = float(section.split(f"| {other} | Pendulum-v1 | ")[1].split()[0])
     assert p["sac"] + p["td3"] == pytest.approx(1.0, abs=0.01)
+
+
+def test_kept_runs_rebuild_the_report_and_resume_the_sweep(tiny_sweep, tmp_path):
+    """Test that --keep-runs copies what the report reads, so that (1) a report from the kept copy alone has the same
+    cells, curves included, (2) the copy passed beside the live runs counts each run once, and (3) restored into an
+    empty runs/ the sweep finds every run done."""
+    cwd = tiny_sweep[0]
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "runs/tiny", "--out",
+                           str(tmp_path / "a"), "--keep-runs"], cwd=cwd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    kept = tmp_path / "a" / "runs"
+    assert sorted(p.parent.name for p in kept.rglob("summary.json")) == sorted(summaries(cwd, "tiny"))
+    assert not list(kept.rglob("*.log")) and not list(kept.rglob("checkpoint*"))
+    expected = json.loads((tmp_path / "a" / "report.json").read_text())
+    for folders in ([str(kept)], ["runs/tiny", str(kept)]):
+        proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *folders, "--out",
+                               str(tmp_path / "b")], cwd=cwd, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        assert json.loads((tmp_path / "b" / "report.json").read_text()) == expected
+        assert "4 runs, 2 cells" in proc.stdout
+    for run in report_py.load_runs(kept):  # the learning curves' events came too
+        original = cwd / "runs" / run["summary"]["args"]["run_name"]
+        steps, returns = report_py.training_curve(run["dir"])
+        assert len(steps) > 0 and np.array_equal(steps, report_py.training_curve(original)[0])
+    fresh = tmp_path / "fresh"
+    shutil.copytree(kept, fresh / "runs")
+    proc = sweep(*SWEEP, "--name", "tiny", *TINY_RUN, cwd=fresh)
+    assert proc.returncode == 0 and "4 runs, 4 already done, 0 to run" in proc.stdout
 
 
 def test_cells_with_one_seed_are_marked(tiny_sweep, tmp_path):
