@@ -26,10 +26,16 @@ def sweep(*flags, cwd, env=None):
                           timeout=900)
 
 
-def report(folder, cwd):
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), folder], cwd=cwd,
+def run_report(*flags, cwd):
+    """benchmark/report.py with these arguments, run in cwd; asserts it succeeded."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *flags], cwd=cwd,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def report(folder, cwd):
+    run_report(folder, cwd=cwd)
     out = Path(cwd) / folder / "report"
     return json.loads((out / "report.json").read_text()), (out / "report.md").read_text(), out
 
@@ -77,10 +83,7 @@ def test_report_computes_improvement_over_each_baseline_asked(tiny_sweep, tmp_pa
     """Test that --baseline (repeatable) gives a probability-of-improvement table against each method named, the
     baseline itself left out of its own table, and P(X > Y) + P(Y > X) = 1 for the pair."""
     cwd = tiny_sweep[0]
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "runs/tiny", "--out", str(tmp_path),
-                           "--no-plots", "--baseline", "td3", "--baseline", "sac"], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    run_report("runs/tiny", "--out", str(tmp_path), "--no-plots", "--baseline", "td3", "--baseline", "sac", cwd=cwd)
     md = (tmp_path / "report.md").read_text()
     p = {}
     for baseline, other in (("td3", "sac"), ("sac", "td3")):
@@ -95,22 +98,18 @@ def test_kept_runs_rebuild_the_report_and_resume_the_sweep(tiny_sweep, tmp_path)
     cells, curves included, (2) the copy passed beside the live runs counts each run once, and (3) restored into an
     empty runs/ the sweep finds every run done."""
     cwd = tiny_sweep[0]
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "runs/tiny", "--out",
-                           str(tmp_path / "a"), "--keep-runs"], cwd=cwd, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    run_report("runs/tiny", "--out", str(tmp_path / "a"), "--keep-runs", cwd=cwd)
     kept = tmp_path / "a" / "runs"
     assert sorted(p.parent.name for p in kept.rglob("summary.json")) == sorted(summaries(cwd, "tiny"))
     assert not list(kept.rglob("*.log")) and not list(kept.rglob("checkpoint*"))
     expected = json.loads((tmp_path / "a" / "report.json").read_text())
     for folders in ([str(kept)], ["runs/tiny", str(kept)]):
-        proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *folders, "--out",
-                               str(tmp_path / "b")], cwd=cwd, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr
+        proc = run_report(*folders, "--out", str(tmp_path / "b"), cwd=cwd)
         assert json.loads((tmp_path / "b" / "report.json").read_text()) == expected
         assert "4 runs, 2 cells" in proc.stdout
     for run in report_py.load_runs(kept):  # the learning curves' events came too
         original = cwd / "runs" / run["summary"]["args"]["run_name"]
-        steps, returns = report_py.training_curve(run["dir"])
+        steps = report_py.training_curve(run["dir"])[0]
         assert len(steps) > 0 and np.array_equal(steps, report_py.training_curve(original)[0])
     fresh = tmp_path / "fresh"
     shutil.copytree(kept, fresh / "runs")
