@@ -11,9 +11,10 @@ reported whole; `cp -r results/equal_hp/runs/. runs/` also lets the sweep skip t
 Tables: method x env, mean +- standard error over seeds of each run's mean evaluation return, clean and confounded
 (paper Tables 1-2 or the appendix tables, by how the runs were trained); the interquartile mean over seeds with a
 95% stratified-bootstrap confidence interval (Agarwal et al. 2021, rliable's method); the seeds and budget of each
-cell; cells resting on fewer than 2 seeds are marked *. Plots: learning curves with standard-error bands (training
-return, periodic clean and confounded evaluation: paper Fig. 3) and the sensitivity curves over noise scales
-(Fig. 4; and over the ma horizon or replace probability where swept).
+cell; cells resting on fewer than 2 seeds are marked *; the sensitivity sweeps' returns at each noise scale.
+Plots: learning curves with standard-error bands (training return, periodic clean and confounded evaluation: paper
+Fig. 3) and the sensitivity curves over noise scales (Fig. 4; and over the ma horizon or replace probability where
+swept).
 """
 import argparse
 import json
@@ -167,10 +168,42 @@ def cells(runs):
             mean, se = mean_se(scores)
             value, lo, hi = iqm_ci(scores)
             cell[name] = {"scores": scores, "mean": mean, "se": se, "iqm": value, "iqm_ci": [lo, hi]}
+        for sweep, (field, _) in SWEEPS.items():
+            if any(r["summary"]["eval"].get(sweep) for r in group):
+                cell[sweep] = sweep_cell(group, sweep, field)
         if all("lq" in r["summary"] for r in group):
             cell["lq"] = lq_cell([r["summary"] for r in group])
         out[key] = cell
     return out
+
+
+def sweep_cell(group, key, field):
+    """The sensitivity sweep of a cell (Fig. 4): for each evaluated value of field (the confounder's std, ma horizon or
+    replace probability), the seeds' mean evaluation returns, their mean and standard error."""
+    points = defaultdict(list)
+    for r in group:
+        for p in r["summary"]["eval"].get(key, []):
+            points[p[field]].append(p["mean"])
+    return [{"value": v, "scores": s, **dict(zip(("mean", "se"), mean_se(s)))} for v, s in sorted(points.items())]
+
+
+def sweep_markdown(table_cells):
+    lines = []
+    for key, (field, label) in SWEEPS.items():
+        rows = {me: c[key] for me, c in table_cells.items() if key in c}
+        if not rows:
+            continue
+        values = sorted({p["value"] for points in rows.values() for p in points})
+        lines += [f"## Sensitivity to the evaluation {label}", "",
+                  f"Evaluation return at each {label} (the paper's Fig. 4; plot: "
+                  f"sensitivity_{field.removeprefix('confounder_')}.png), mean +- standard error over seeds.", "",
+                  "| method | env | " + " | ".join(f"{v:g}" for v in values) + " |", "|---|---|" + "---|" * len(values)]
+        for (m, e), points in rows.items():
+            by_value = {p["value"]: p for p in points}
+            lines.append(f"| {m} | {e} | " + " | ".join(
+                f"{by_value[v]['mean']:.1f} ± {by_value[v]['se']:.1f}" if v in by_value else "" for v in values) + " |")
+        lines.append("")
+    return lines
 
 
 def lq_cell(summaries):
@@ -291,6 +324,7 @@ def markdown(table_cells, folder, commands=(), baselines=("sac",)):
         lines.append("")
     for baseline in baselines:
         lines += improvement_markdown(table_cells, baseline)
+    lines += sweep_markdown(table_cells)
     lines += parity_markdown(table_cells)
     lines += lq_markdown(table_cells)
     lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",

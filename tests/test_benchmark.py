@@ -59,6 +59,13 @@ def check_report_matches_runs(cwd, name):
             assert f"| {algo} | {mean:.1f} ± {se:.1f} |" in md
             lo, hi = cell[name_]["iqm_ci"]
             assert min(scores) <= lo <= cell[name_]["iqm"] <= hi <= max(scores)
+        assert [p["value"] for p in cell["sweep"]] == [0.5, 1.0]  # --eval-confounder-stds 0.5 1.0
+        for j, point in enumerate(cell["sweep"]):
+            scores = [runs[f"Pendulum-v1__{algo}__{s}"]["eval"]["sweep"][j]["mean"] for s in (1, 2)]
+            assert point["scores"] == scores and point["mean"] == pytest.approx(sum(scores) / 2)
+            assert point["se"] == pytest.approx(abs(scores[0] - scores[1]) / 2)
+        means = [f"{p['mean']:.1f} ± {p['se']:.1f}" for p in cell["sweep"]]
+        assert f"| {algo} | Pendulum-v1 | {' | '.join(means)} |" in md.split("## Sensitivity to the evaluation")[1]
     assert (out / "learning_curves.png").stat().st_size > 10000 and (out / "sensitivity_std.png").is_file()
     assert "± " in md and not any(line.endswith(" * |") or " * |" in line for line in md.splitlines())  # 2 seeds each
 
@@ -144,7 +151,8 @@ def test_failed_run_leaves_others_and_exits_nonzero(tmp_path):
     assert proc.returncode == 1
     assert "FAILED (exit 2) mixed/NoSuchEnv-v0__sac__1" in proc.stdout and "ok mixed/Pendulum-v1__sac__1" in proc.stdout
     assert "1 failed" in proc.stderr and "mixed/NoSuchEnv-v0__sac__1" in proc.stderr
-    assert "is not a gymnasium environment that gym.make can build" in (tmp_path / "runs/mixed/logs/NoSuchEnv-v0__sac__1.log").read_text()
+    log = (tmp_path / "runs/mixed/logs/NoSuchEnv-v0__sac__1.log").read_text()
+    assert "is not a gymnasium environment that gym.make can build" in log
 
 
 @pytest.mark.parametrize("flags, message", [
