@@ -30,6 +30,11 @@ SWEEPS = {"sweep": ("confounder_std", "confounder std"), "sweep_horizon": ("conf
           "sweep_prob": ("confounder_prob", "replace probability alpha")}
 
 
+def sweep_png(field):
+    """The file name of a sensitivity plot, named in the report's table too."""
+    return f"sensitivity_{field.removeprefix('confounder_')}.png"
+
+
 def method_name(summary):
     return summary["args"]["exp_name"].removesuffix("_continuous_action")
 
@@ -195,8 +200,8 @@ def sweep_markdown(table_cells):
             continue
         values = sorted({p["value"] for points in rows.values() for p in points})
         lines += [f"## Sensitivity to the evaluation {label}", "",
-                  f"Evaluation return at each {label} (the paper's Fig. 4; plot: "
-                  f"sensitivity_{field.removeprefix('confounder_')}.png), mean +- standard error over seeds.", "",
+                  f"Evaluation return at each {label} (the paper's Fig. 4; plot: {sweep_png(field)}), mean +- "
+                  "standard error over seeds.", "",
                   "| method | env | " + " | ".join(f"{v:g}" for v in values) + " |", "|---|---|" + "---|" * len(values)]
         for (m, e), points in rows.items():
             by_value = {p["value"]: p for p in points}
@@ -439,7 +444,7 @@ def plots(runs, out):
             axes[0][j].set_ylabel("evaluation return")
         axes[0][0].legend(fontsize=8)
         fig.tight_layout()
-        name = f"sensitivity_{field.removeprefix('confounder_')}.png"
+        name = sweep_png(field)
         fig.savefig(out / name, dpi=100)
         plt.close(fig)
         written.append(name)
