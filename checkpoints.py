@@ -88,7 +88,7 @@ def _env_state(env) -> dict:
     for layer in _layers(env):
         st = {}
         for name in ("_elapsed_steps", "episode_returns", "episode_lengths", "episode_count", "_has_reset", "u",
-                     "_history", "s", "_moments", "_steps", "state", "last_u", "_seed"):
+                     "_history", "past", "last_obs", "s", "_moments", "_steps", "state", "last_u", "_seed"):
             if name in vars(layer) and not callable(vars(layer)[name]):
                 st[name] = vars(layer)[name]
         if isinstance(layer, ConfoundedAction):

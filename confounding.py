@@ -4,7 +4,10 @@
   kinds in ``KINDS`` (``iid`` is the DoSAC paper's setting, section 5; see ``README.md`` for every kind's formula).
 - ``ConfoundedLQEnv`` (registered as ``ConfoundedLQ-v0``): a linear-quadratic task with an AR(1) confounder inside
   whose deconfounded and confounded solutions are known in closed form (``lq_*`` functions).
-- ``make`` builds an env with its confounder; ``executed_actions`` reads what a vector env really executed.
+- ``History``: the agent's own last H transitions (observation, NOMINAL action, a has-past mask) appended to its
+  observation, outside the confounder (``--history H``): what a memoryless agent lacks to infer a u with memory.
+- ``make`` builds an env with its confounder (and history); ``executed_actions`` reads what a vector env really
+  executed.
 
 Running an experiment (the shared flags, evaluation, summaries, progress) is in ``experiment.py``, and resuming one
 in ``checkpoints.py``; the scripts import these three modules and never each other (CleanRL's rule).
@@ -32,6 +35,7 @@ __all__ = [
     "Confounder",
     "ConfoundedAction",
     "ConfoundedLQEnv",
+    "History",
     "make",
     "executed_actions",
     "executed_bounds",
@@ -196,6 +200,65 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
 
+class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Appends the agent's last ``length`` transitions to its observation:
+    ``[o_t, (o_{t-1}, a_{t-1}, 1), ..., (o_{t-H}, a_{t-H}, 1)]``, a lag's block all zeros (its mask 0) before the
+    episode has that much past. Each ``a_{t-k}`` is the action the agent passed to ``step``: placed OUTSIDE the
+    confounder (``make`` does), that is the NOMINAL action, never the executed ``a + u`` (that would be the
+    executed-action oracle). With noise-free dynamics the past transitions reveal the past u, so under a confounder
+    with memory E[u_t | past] is a function of what the agent sees: the standard remedy for partial observability,
+    as frame stacking (Mnih et al. 2015) and history-based adaptation (Kumar et al. 2021, RMA) do.
+
+    The observation space grows from ``n`` to ``n + H (n + m + 1)`` (m the action size). The state, ``past`` and
+    ``last_obs``, is what ``checkpoints.py`` saves.
+
+    Example:
+        >>> env = History(gym.make("Pendulum-v1"), length=2)
+        >>> obs, _ = env.reset(seed=0)
+        >>> obs.shape, obs[3:].tolist() == [0.0] * 10
+        ((13,), True)
+        >>> obs2 = env.step(np.array([0.5], dtype=np.float32))[0]
+        >>> bool(np.allclose(obs2[3:8], [*obs[:3], 0.5, 1.0])), obs2[8:].tolist() == [0.0] * 5
+        (True, True)
+    """
+
+    def __init__(self, env: gym.Env, length: int = 1):
+        obs_space, act_space = env.observation_space, env.action_space
+        if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+            raise ValueError(f"--history needs a 1-D Box observation space, got {obs_space}")
+        if not isinstance(act_space, gym.spaces.Box):
+            raise ValueError(f"--history needs a Box action space, got {type(act_space).__name__}")
+        if length < 1:
+            raise ValueError(f"History length must be >= 1, got {length}")
+        gym.utils.RecordConstructorArgs.__init__(self, length=length)
+        gym.Wrapper.__init__(self, env)
+        self.length = length
+        n, m = obs_space.shape[0], int(np.prod(act_space.shape))
+        dtype = np.result_type(obs_space.dtype, np.float32)
+        block_low = np.concatenate([obs_space.low, act_space.low.ravel(), [0.0]])
+        block_high = np.concatenate([obs_space.high, act_space.high.ravel(), [1.0]])
+        self.observation_space = gym.spaces.Box(np.concatenate([obs_space.low, np.tile(block_low, length)]).astype(dtype),
+                                                np.concatenate([obs_space.high, np.tile(block_high, length)]).astype(dtype),
+                                                dtype=dtype)
+        self.past = np.zeros((length, n + m + 1), dtype=dtype)  # row k-1: (o_{t-k}, a_{t-k}, has it)
+        self.last_obs = np.zeros(n, dtype=dtype)
+
+    def _observation(self, obs) -> np.ndarray:
+        self.last_obs = np.asarray(obs, dtype=self.past.dtype).copy()
+        return np.concatenate([self.last_obs, self.past.ravel()])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.past[:] = 0.0
+        return self._observation(obs), info
+
+    def step(self, action):
+        row = np.concatenate([self.last_obs, np.asarray(action, dtype=self.past.dtype).ravel(), [1.0]])
+        self.past = np.concatenate([row[None], self.past[:-1]])
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._observation(obs), reward, terminated, truncated, info
+
+
 # --------------------------------------------------------------------------------------------------------------
 # The known-answer environment (method notes, section 5)
 # --------------------------------------------------------------------------------------------------------------
@@ -327,9 +390,14 @@ def lq_lambda(k_hat, k_do, k_obs) -> float:
 # --------------------------------------------------------------------------------------------------------------
 
 
-def make(env_id: str, confounder: Confounder, seed: int | None = None, **kwargs) -> gym.Env:
+def make(env_id: str, confounder: Confounder, seed: int | None = None, history: int = 0, **kwargs) -> gym.Env:
     """``gym.make(env_id, **kwargs)`` with the confounder applied: the wrapper, or on ConfoundedLQ-v0 its own AR(1)
-    inside."""
+    inside; with ``history`` H > 0, ``History`` around it (outside the confounder: it records nominal actions)."""
+    env = _make_confounded(env_id, confounder, seed, **kwargs)
+    return History(env, history) if history else env
+
+
+def _make_confounded(env_id: str, confounder: Confounder, seed: int | None, **kwargs) -> gym.Env:
     if env_id == LQ_ID:
         if confounder.kind not in ("none", "iid", "ar1", "episodic") or confounder.mean != 0.0 or confounder.shared:
             raise ValueError(f"{LQ_ID} carries its own zero-mean AR(1) confounder: use --confounder none, iid, ar1 or "

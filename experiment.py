@@ -42,6 +42,7 @@ __all__ = [
     "periodic_evaluation",
     "final_evaluation",
     "lq_gains",
+    "lq_rollout_gains",
     "lq_report",
     "write_summary",
     "Progress",
@@ -109,6 +110,9 @@ class RunArgs:
     """one scalar draw broadcast to every action dimension (Swamy et al. 2022)"""
     confounder_prob: float = 0.0
     """replace: probability alpha that the executed action is uniform in the box (Tessler et al. 2019)"""
+    history: int = 0
+    """the agent observes its last H transitions (observation, its own nominal action, a has-past mask) beside s_t,
+    in training and evaluation (confounding.History, outside the confounder); 0: memoryless, as in the paper"""
 
     # Evaluation (deterministic policy, raw returns, seeds disjoint from training's)
     eval_episodes: int = 10
@@ -216,6 +220,8 @@ def _check_args(args) -> None:
                          "only; here use nominal or executed")
     if getattr(args, "iv_lags", 0) < 0 or getattr(args, "iv_frequency", 1) < 1:
         raise UsageError(f"--iv-lags must be >= 0 and --iv-frequency >= 1, got {args.iv_lags}, {args.iv_frequency}")
+    if args.history < 0:
+        raise UsageError(f"--history must be >= 0 (0: a memoryless agent), got {args.history}")
     if args.eval_frequency < 0:
         raise UsageError(f"--eval-frequency must be >= 0 (0 turns periodic evaluation off), got {args.eval_frequency}")
     if hasattr(args, "learning_starts") and args.learning_starts >= args.total_timesteps:
@@ -241,7 +247,7 @@ def _check_args(args) -> None:
                          "these scripts need a continuous (Box) one")
     for evaluation in (False, True):
         try:
-            make(args.env_id, confounder_from_args(args, evaluation), seed=0).close()
+            make(args.env_id, confounder_from_args(args, evaluation), seed=0, history=args.history).close()
         except ValueError as e:
             raise UsageError(f"{'--eval-confounder' if evaluation else '--confounder'}: {e}") from None
 
@@ -260,15 +266,16 @@ critics where a script has two)."""
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's, the same for every method
 
 
-def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int) -> dict:
+def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int, history: int = 0) -> dict:
     """Runs ``episodes`` episodes of ``policy`` on ``env_id`` under ``confounder`` and returns their raw returns.
 
     Episode i is reset with seed ``seed + EVAL_SEED_OFFSET + i`` (the confounder too), so clean and confounded
     evaluations of one run start from the same states. The policy's action is clipped to the env's action box
     before the confounder is added. The policy sees raw observations (a PPO policy normalises
-    them with its frozen training statistics) and the returns are the environment's own rewards.
+    them with its frozen training statistics), with its last ``history`` transitions where it was trained with them,
+    and the returns are the environment's own rewards.
     """
-    env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder))
+    env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder, history=history))
     low, high = env.action_space.low, env.action_space.high
     returns, lengths = [], []
     for i in range(episodes):
@@ -292,11 +299,11 @@ def periodic_evaluation(policy: Policy, args, writer, global_step: int, history:
     ``lq_gains``), so that their convergence shows in TensorBoard and in the summary's ``periodic`` list."""
     point = {"step": int(global_step)}
     for name, confounder in (("clean", Confounder("none")), ("confounded", confounder_from_args(args, True))):
-        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history)
         writer.add_scalar(f"eval/episodic_return_{name}", result["mean"], global_step)
         point[name] = result["mean"]
     if args.env_id == LQ_ID and envs is not None:
-        gains = lq_gains(policy, critic, envs)
+        gains = lq_gains(policy, critic, envs, args.history, args.seed)
         for key in ("k_hat", "k_critic", "lambda", "lambda_critic"):
             if gains.get(key) is not None and math.isfinite(gains[key]):
                 writer.add_scalar(f"lq/{key}", gains[key], global_step)
@@ -315,8 +322,8 @@ def final_evaluation(policy: Policy, args) -> dict:
     at each of ``--eval-confounder-probs``). Each entry names its value as ``confounder_{std,horizon,prob}``."""
     confounder = confounder_from_args(args, evaluation=True)
     out = {
-        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed),
-        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed),
+        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed, args.history),
+        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history),
         "confounder": _describe(confounder),
         "train_confounder": _describe(confounder_from_args(args)),
     }
@@ -327,7 +334,7 @@ def final_evaluation(policy: Policy, args) -> dict:
         out[key] = []
         for value in values:
             swept = dataclasses.replace(confounder, kind=kind, **{field: value})
-            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed)
+            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed, args.history)
             out[key].append({f"confounder_{field}": value, "marginal_std": swept.marginal_std, **result})
     return out
 
@@ -336,30 +343,77 @@ LQ_STATE_GRID = np.linspace(-1.0, 1.0, 21, dtype=np.float32)  # states s at whic
 LQ_ACTION_GRID = 1201  # actions per state at which the critic's argmax is searched (a step of 0.005 in +-3)
 
 
-def lq_gains(policy: Policy, critic: Critic | None, envs) -> dict:
+def lq_gains(policy: Policy, critic: Critic | None, envs, history: int = 0, seed: int = 0) -> dict:
     """The gains of a run on ConfoundedLQ-v0 (1-D): ``k_hat``, minus the slope of the deterministic action over the
     states ``LQ_STATE_GRID``; ``k_critic``, minus the slope of argmax_a Q(s, a) over the same states (the greedy
     policy of the critic, searched on ``LQ_ACTION_GRID`` actions of the box; None without a critic);
     ``k_do = 1 / beta``; ``k_obs = 1 / beta + c``, c the slope of u_t on s_t in the training envs' recent data
     (their last ``moment_window`` steps, pooled); and lambda for each gain (``lq_lambda``).
 
+    An agent with ``history`` sees more than s, so no state grid defines its gain: both slopes are read along
+    clean rollouts instead (``lq_rollout_gains``); ``gain_source`` says which (for a memoryless agent the two
+    agree where the policy is linear).
+
     k_critic beside k_hat says where a bias sits: a critic with k_critic near k_obs carries the confounding, and an
     actor that maximises it inherits it, whatever else it conditions on (method notes, section 8)."""
     lq = envs.envs[0].unwrapped
-    grid = LQ_STATE_GRID[:, None]
-    k_hat = -float(np.polyfit(grid[:, 0], policy(grid)[:, 0], 1)[0])
+    if history:
+        k_hat, k_critic = lq_rollout_gains(policy, critic, history, seed)
+    else:
+        grid = LQ_STATE_GRID[:, None]
+        k_hat = -float(np.polyfit(grid[:, 0], policy(grid)[:, 0], 1)[0])
+        k_critic = None if critic is None else _critic_gain(critic, grid, grid[:, 0], lq.action_space)
     moments = np.sum([e.unwrapped.moments for e in envs.envs], axis=0)
     c = float(moments[0] / moments[1]) if moments[1] > 0 else float("nan")
     k_do, k_obs = 1.0 / lq.beta, 1.0 / lq.beta + c
-    out = {"k_hat": k_hat, "k_do": k_do, "k_obs": k_obs, "data_slope": c, "lambda": lq_lambda(k_hat, k_do, k_obs),
-           "k_critic": None, "lambda_critic": None}
-    if critic is not None:
-        actions = np.linspace(lq.action_space.low[0], lq.action_space.high[0], LQ_ACTION_GRID, dtype=np.float32)
-        obs = np.repeat(grid, len(actions), 0)  # (states x actions, 1), state-major
-        values = np.asarray(critic(obs, np.tile(actions, len(grid))[:, None])).reshape(len(grid), len(actions))
-        k_critic = -float(np.polyfit(grid[:, 0], actions[values.argmax(1)], 1)[0])
-        out |= {"k_critic": k_critic, "lambda_critic": lq_lambda(k_critic, k_do, k_obs)}
-    return out
+    return {"k_hat": k_hat, "k_do": k_do, "k_obs": k_obs, "data_slope": c, "lambda": lq_lambda(k_hat, k_do, k_obs),
+            "k_critic": k_critic, "lambda_critic": None if k_critic is None else lq_lambda(k_critic, k_do, k_obs),
+            "gain_source": "rollouts" if history else "grid"}
+
+
+def _critic_gain(critic: Critic, obs: np.ndarray, states: np.ndarray, box: gym.spaces.Box) -> float:
+    """Minus the slope over ``states`` of the critic's greedy action argmax_a Q(obs, a), searched on
+    ``LQ_ACTION_GRID`` actions of the 1-D action ``box``."""
+    actions = np.linspace(box.low[0], box.high[0], LQ_ACTION_GRID, dtype=np.float32)
+    rows = np.repeat(obs, len(actions), 0)  # (states x actions, obs_dim), state-major
+    values = np.asarray(critic(rows, np.tile(actions, len(obs))[:, None])).reshape(len(obs), len(actions))
+    return -float(np.polyfit(states, actions[values.argmax(1)], 1)[0])
+
+
+LQ_ROLLOUT_EPISODES = 10  # clean episodes whose states give an agent with history its gains
+LQ_CRITIC_STATES = 200  # of their observations, at most this many (evenly spaced) for the critic's argmax
+
+
+def lq_rollout_gains(policy: Policy, critic: Critic | None, history: int = 0, seed: int = 0,
+                     episodes: int = LQ_ROLLOUT_EPISODES) -> tuple[float, float | None]:
+    """(k_hat, k_critic) along clean rollouts of ConfoundedLQ-v0 (1-D): minus the least-squares slope of the
+    deterministic action a_t on s_t over the visited observations (with their ``history``), and of the critic's
+    greedy action at up to ``LQ_CRITIC_STATES`` of them (None without a critic). The episodes use the evaluation
+    seeds. For a memoryless linear policy a = -k s both equal the grid gains of ``lq_gains``.
+
+    Example:
+        >>> k_hat, k_critic = lq_rollout_gains(lambda x: -1.3 * x[:, :1], None, history=2)
+        >>> round(k_hat, 6), k_critic
+        (1.3, None)
+    """
+    env = make(LQ_ID, Confounder("none"), history=history)
+    low, high = env.action_space.low, env.action_space.high
+    obs_rows, actions = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        truncated = False
+        while not truncated:
+            action = policy(obs[None])[0]
+            obs_rows.append(obs)
+            actions.append(action[0])
+            obs, _, _, truncated, _ = env.step(np.clip(action, low, high))
+    env.close()
+    obs_rows = np.asarray(obs_rows, dtype=np.float32)
+    k_hat = -float(np.polyfit(obs_rows[:, 0], np.asarray(actions), 1)[0])
+    if critic is None:
+        return k_hat, None
+    pick = obs_rows[np.linspace(0, len(obs_rows) - 1, min(LQ_CRITIC_STATES, len(obs_rows))).astype(int)]
+    return k_hat, _critic_gain(critic, pick, pick[:, 0], env.action_space)
 
 
 def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
@@ -367,7 +421,7 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
     returns clean, at rho and at -rho next to their closed-form values for gain k_hat."""
     lq = envs.envs[0].unwrapped
     beta, sigma, rho = lq.beta, lq.sigma, lq.rho
-    out = lq_gains(policy, critic, envs) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
+    out = lq_gains(policy, critic, envs, args.history, args.seed) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
     k_hat = out["k_hat"]
     cases = {"clean": (Confounder("none"), 0.0)}  # name: (confounder, its rho in the closed form)
     if rho == 1.0:  # the episodic bias: no -rho twin
@@ -377,7 +431,7 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
         cases |= {"rho": (Confounder("ar1", std=sigma, rho=rho), rho),
                   "minus_rho": (Confounder("ar1", std=sigma, rho=-rho), -rho)}
     for name, (confounder, case_rho) in cases.items():
-        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed)
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history)
         try:
             closed = lq_return(k_hat, case_rho, beta, confounder.std if confounder.kind != "none" else 0.0,
                                lq.sigma_w)

@@ -80,13 +80,13 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     """--critic-action iv: steps between refits of the two-stage least squares (its moments span the whole run)"""
 
 
-def make_env(env_id, seed, idx, capture_video, run_name, confounder):
+def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0):
     def thunk():
         if capture_video and idx == 0:
-            env = confounding.make(env_id, confounder, seed, render_mode="rgb_array")
+            env = confounding.make(env_id, confounder, seed, history, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
-            env = confounding.make(env_id, confounder, seed)
+            env = confounding.make(env_id, confounder, seed, history)
         env = gym.wrappers.RecordEpisodeStatistics(env)
         env.action_space.seed(seed)
         return env
@@ -301,7 +301,8 @@ if __name__ == "__main__":
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder) for i in range(args.num_envs)],
+        [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder, args.history)
+         for i in range(args.num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     assert isinstance(envs.single_action_space, gym.spaces.Box), "only continuous action space is supported"

@@ -298,6 +298,78 @@ def improvement_markdown(table_cells, baseline="sac"):
     return lines
 
 
+MEMORY_CONFOUNDERS = ("ar1", "episodic")  # the mujoco-map's cells are named {confounder}_{method}
+
+
+def did(sac_mem, oracle_mem, sac_iid, oracle_iid, reps=REPS, seed=0):
+    """The effect of confounding as a difference-in-differences: (oracle - SAC) under a confounder with memory minus
+    (oracle - SAC) under iid noise of the same std, each a difference of seed means; its 95% percentile interval
+    from arch's IndependentSamplesBootstrap (the four cells' seeds resampled independently: runs of different
+    methods share a seed but not a trajectory), and the smallest effect the runs could detect, (1.96 + 0.84) times
+    the bootstrap standard error (two-sided 5% test at 80% power)."""
+    from arch.bootstrap import IndependentSamplesBootstrap
+
+    def stat(a, b, c, d):
+        return np.array([(b.mean() - a.mean()) - (d.mean() - c.mean())])
+
+    arrays = [np.asarray(x, dtype=float) for x in (sac_mem, oracle_mem, sac_iid, oracle_iid)]
+    boot = IndependentSamplesBootstrap(*arrays, seed=np.random.default_rng(seed))
+    lo, hi = boot.conf_int(stat, reps=reps, method="percentile")[:, 0]
+    boot.reset()
+    se = float(np.sqrt(boot.cov(stat, reps=reps)[0, 0]))
+    return float(stat(*arrays)[0]), float(lo), float(hi), (1.96 + 0.84) * se
+
+
+def map_markdown(table_cells):
+    """The mujoco-map's tables, per env and memory confounder c: each c_method against c_sac and c_oracle
+    (probability of improvement, clean and confounded), and the difference-in-differences of ``did`` with the
+    iid cells as the control."""
+    lines = []
+    for e in sorted({e for _, e in table_cells}):
+        get = lambda m: table_cells.get((m, e))  # noqa: E731
+        if get("iid_sac") is None or get("iid_oracle") is None:
+            continue
+        rows, pairs = [], []
+        for c in ("iid", *MEMORY_CONFOUNDERS):
+            sac, oracle = get(f"{c}_sac"), get(f"{c}_oracle")
+            if sac is None or oracle is None:
+                continue
+            for (m, e2), cell in table_cells.items():
+                if e2 != e or not m.startswith(f"{c}_") or m in (f"{c}_sac", f"{c}_oracle") or len(cell["seeds"]) < 2:
+                    continue
+                ps = [improvement(cell[n]["scores"], ref[n]["scores"]) for n in ("clean", "confounded")
+                      for ref in (sac, oracle)]
+                rows.append(f"| {m} | {len(cell['seeds'])} | {cell['clean']['mean']:.2f} ± {cell['clean']['se']:.2f} "
+                            f"| {cell['confounded']['mean']:.2f} ± {cell['confounded']['se']:.2f} | "
+                            + " | ".join(f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in ps) + " |")
+            if c == "iid":
+                continue
+            for n in ("clean", "confounded"):
+                d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], get("iid_sac")[n]["scores"],
+                                     get("iid_oracle")[n]["scores"])
+                gap = oracle[n]["mean"] - sac[n]["mean"]
+                gap_iid = get("iid_oracle")[n]["mean"] - get("iid_sac")[n]["mean"]
+                verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
+                seeds = f"{len(sac['seeds'])}/{len(oracle['seeds'])}"
+                pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] "
+                             f"| {mde:.2f} | {verdict} |")
+        lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
+                  "gap = oracle (SAC with --critic-action executed) minus SAC, each the mean over seeds of its runs' "
+                  "mean evaluation return; the effect = the gap under the memory confounder minus the gap under iid "
+                  "noise of the same std (what learning on the executed action gives anyway). 95% percentile "
+                  "bootstrap interval over the four cells' seeds, resampled independently; detectable: the "
+                  "smallest effect these seeds would detect (2.8 bootstrap standard errors: 5% test, 80% power).", "",
+                  "| confounder | evaluation | seeds (SAC/oracle) | gap | gap under iid | effect [95% CI] | detectable "
+                  "| |", "|---|---|---|---|---|---|---|---|", *pairs, ""]
+        if rows:
+            lines += [f"## {e}: each method against SAC and the oracle under the same confounder", "",
+                      "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "
+                      "difference).", "",
+                      "| method | seeds | clean | confounded | P(> SAC) clean | P(> oracle) clean | P(> SAC) confounded "
+                      "| P(> oracle) confounded |", "|---|---|---|---|---|---|---|---|", *rows, ""]
+    return lines
+
+
 def fmt_steps(steps):
     return "/".join(f"{s / 1e6:g}M" if s >= 1e6 else f"{s / 1e3:g}k" if s >= 1e3 else str(s) for s in steps)
 
@@ -329,6 +401,7 @@ def markdown(table_cells, folder, commands=(), baselines=("sac",)):
         lines.append("")
     for baseline in baselines:
         lines += improvement_markdown(table_cells, baseline)
+    lines += map_markdown(table_cells)
     lines += sweep_markdown(table_cells)
     lines += parity_markdown(table_cells)
     lines += lq_markdown(table_cells)

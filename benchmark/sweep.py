@@ -30,6 +30,10 @@ EXPERIMENTS = {
                      "iv, all at width 256 and equal learning rates, and SAC trained clean; 100k steps",
     "equal-hp": "Walker2d-v4 under the paper's iid std 1.0, evaluated clean, confounded and over Fig. 4's stds: SAC at "
                 "CleanRL's defaults, SAC at the paper's (512, lr 1e-3), DoSAC at its defaults; 100k steps",
+    "mujoco-map": "where confounding changes what SAC learns (issue 25): per env of --env-ids (default Reacher-v4), "
+                  "SAC and the executed-action oracle under iid, ar1 rho 0.95 and episodic std 0.5, SAC with "
+                  "--history 1 / 4 / 16, DoSAC paper mode at SAC's width and learning rates and at its own defaults, "
+                  "and --critic-action iv; width 256, fp32, 20 evaluation episodes; Reacher 20k steps, others 100k",
     "bf16-parity": "--precision fp32 against bf16, trained clean: SAC (width 256) on Hopper-v4 and HalfCheetah-v4 at "
                    "50k steps, DoSAC (its width 512) on Hopper-v4 at 30k; the report pairs each seed's two runs",
 }
@@ -55,6 +59,8 @@ def lq_cells():
         "dosac_qexec": ("dosac", ["--critic-action", "executed"]),
         "sac_qiv": ("sac", ["--critic-action", "iv"]),  # the executed action estimated, u hidden (instruments.py)
         "dosac_qiv": ("dosac", ["--critic-action", "iv"]),
+        "sac_h1": ("sac", ["--history", "1"]),  # the agent's own last transition(s) observed, u hidden (issue 25)
+        "sac_h4": ("sac", ["--history", "4"]),
     }
     ar1 = ["--confounder", "ar1", "--confounder-rho"]
     settings = {  # label: (confounder flags, gamma, methods)
@@ -62,7 +68,8 @@ def lq_cells():
         "rho0_g0": ([*ar1, "0.0"], "0", ["sac", "dosac", "sac_qexec"]),
         "rho0.8_g0.9": ([*ar1, "0.8"], "0.9", ["sac", "dosac", "dosac_buffer_bdexec", "sac_qexec"]),
         "rho0.5_g0": ([*ar1, "0.5"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv"]),
-        "episodic_g0": (["--confounder", "episodic"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv"]),
+        "episodic_g0": (["--confounder", "episodic"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv",
+                                                             "sac_h1", "sac_h4"]),
     }
     cells = {}
     for setting, (confounder, gamma, names) in settings.items():
@@ -96,6 +103,26 @@ def equal_hp_cells():
             "dosac": ("Walker2d-v4", "dosac", paper)}
 
 
+MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1", "--confounder-rho", "0.95"],
+                   "episodic": ["--confounder", "episodic"]}
+MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
+
+
+def mujoco_map_cells():
+    """The map of issue 25: the effect of confounding is the oracle-minus-SAC gap under a confounder with memory
+    minus the same gap under iid noise of the same std (report.py's difference-in-differences). The env of each cell
+    is None: the sweep runs it on each of --env-ids, with MAP_BUDGETS' budget."""
+    same = ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3", "--confounder-std", "0.5",
+            "--eval-episodes", "20", "--eval-frequency", "5000"]
+    methods = {"sac": ("sac", []), "oracle": ("sac", ["--critic-action", "executed"]),
+               "sac_h1": ("sac", ["--history", "1"]), "sac_h4": ("sac", ["--history", "4"]),
+               "sac_h16": ("sac", ["--history", "16"]), "sac_qiv": ("sac", ["--critic-action", "iv"]),
+               "dosac": ("dosac", []),  # paper mode at SAC's width and learning rates (same)
+               "dosac_own": ("dosac", ["--hidden-dim", "512", "--policy-lr", "1e-3", "--q-lr", "1e-3"])}
+    return {f"{c}_{m}": (None, algo, [*same, *MAP_CONFOUNDERS[c], *flags])
+            for c in MAP_CONFOUNDERS for m, (algo, flags) in methods.items()}
+
+
 def bf16_parity_cells():
     """Does bf16 change learning? Each cell in both precisions, same seeds (so the same initial weights and random
     phase), a budget of its own (the fourth element), evaluated every 5k steps, checkpointed every 10k."""
@@ -107,7 +134,7 @@ def bf16_parity_cells():
 
 
 CELLS = {"confounded-lq": lq_cells, "mujoco-memory": mujoco_memory_cells, "equal-hp": equal_hp_cells,
-         "bf16-parity": bf16_parity_cells}
+         "bf16-parity": bf16_parity_cells, "mujoco-map": mujoco_map_cells}
 CELL_BUDGETS = {"confounded-lq": LQ_BUDGET, "mujoco-memory": MUJOCO_BUDGET, "equal-hp": MUJOCO_BUDGET}
 
 
@@ -145,10 +172,13 @@ def plan(args):
     runs = []
     if args.experiment in CELLS:  # seed-major: a sweep stopped early has whole seeds of every cell
         cells = [(label, cell) for label, cell in CELLS[args.experiment]().items() if not args.cells or label in args.cells]
+        # a cell without an env runs on each of --env-ids (mujoco-map), at its env's budget
+        cells = [(label, (e, *rest)) for label, (env_id, *rest) in cells for e in ([env_id] if env_id else args.env_ids)]
         for seed in args.seeds:
             for label, (env_id, algo, flags, *own_budget) in cells:  # a cell may carry its own budget
                 run_name = f"{args.name}/{env_id}__{label}__{seed}"
-                budget = args.total_timesteps or (own_budget[0] if own_budget else CELL_BUDGETS[args.experiment])
+                budget = args.total_timesteps or (own_budget[0] if own_budget else CELL_BUDGETS.get(
+                    args.experiment, MAP_BUDGETS.get(env_id, MUJOCO_BUDGET)))
                 cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed), "--exp-name",
                        label, "--run-name", run_name, "--total-timesteps", str(budget), *flags, *args.extra]
                 runs.append((run_name, Path("runs") / args.name / "logs" / f"{env_id}__{label}__{seed}.log", cmd))
@@ -280,7 +310,8 @@ def parse(argv):
     s.add_argument("--wait", action="store_true", help="wait for the job array to end, then report failures")
     args = p.parse_args(argv)
     args.extra = extra
-    args.env_ids = PAPER_ENVS if args.env_ids is None else args.env_ids
+    args.env_ids = (["Reacher-v4"] if args.experiment == "mujoco-map" else PAPER_ENVS) if args.env_ids is None \
+        else args.env_ids
     args.name = args.name or args.experiment
     if args.cells and args.experiment not in CELLS:
         fail(f"--cells applies to {', '.join(CELLS)} only")

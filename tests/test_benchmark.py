@@ -236,7 +236,7 @@ def test_confounded_lq_experiment_cells(tmp_path):
     proc = sweep("--experiment", "confounded-lq", "--seeds", "1", "2", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[0] == "confounded-lq: 54 runs, 0 already done, 54 to run"
+    assert lines[0] == "confounded-lq: 62 runs, 0 already done, 62 to run"
     qexec = [line for line in lines if "--exp-name rho0.8_g0_sac_qexec " in line]
     assert len(qexec) == 2 and "sac_continuous_action.py --env-id ConfoundedLQ-v0" in qexec[0]
     assert "--critic-action executed" in qexec[0] and "--confounder-rho 0.8 --gamma 0" in qexec[0]
@@ -334,3 +334,50 @@ def test_parity_table_pairs_seeds_and_bounds_the_difference():
              ("sac_bf16", "Hopper-v4"): cell([1, 2, 3, 4, 5], [150.0, 160.0, 310.0, 380.0, 520.0])}
     assert next(line for line in report_py.parity_markdown(noisy) if line.startswith("| sac |")).endswith(
         "no difference resolved |")
+
+
+def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
+    """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
+    (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H."""
+    lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert lines[0] == "mujoco-map: 24 runs, 0 already done, 24 to run"
+    assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line and "--confounder-std 0.5" in line
+               for line in lines[1:])
+    oracle = next(line for line in lines if "--exp-name episodic_oracle " in line)
+    assert "--confounder episodic --critic-action executed" in oracle
+    assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in lines if "--exp-name ar1_sac " in line)
+    assert "--history 16" in next(line for line in lines if "--exp-name iid_sac_h16 " in line)
+    two = sweep("--experiment", "mujoco-map", "--env-ids", "Reacher-v4", "HalfCheetah-v4", "--cells", "iid_sac",
+                "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert two[0] == "mujoco-map: 2 runs, 0 already done, 2 to run"
+    assert "--env-id HalfCheetah-v4" in two[2] and "--total-timesteps 100000" in two[2]
+    assert "runs/mujoco-map/logs/HalfCheetah-v4__iid_sac__1.log" in two[2]
+
+
+def test_difference_in_differences_and_its_table():
+    """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
+    holds it and excludes 0 for a clear effect only, that the detectable effect is 2.8 bootstrap standard errors
+    (near 2.8 times the analytic one), and that the table names each verdict and compares a history cell with its
+    confounder's SAC and oracle."""
+    rng = np.random.default_rng(0)
+    sac_m, oracle_m, sac_i, oracle_i = (rng.normal(mu, 1.0, 8) for mu in (0.0, 3.0, 0.0, 0.5))
+    d, lo, hi, mde = report_py.did(sac_m, oracle_m, sac_i, oracle_i)
+    expected = (oracle_m.mean() - sac_m.mean()) - (oracle_i.mean() - sac_i.mean())
+    assert d == pytest.approx(expected) and lo < d < hi and lo > 0
+    analytic = np.sqrt(sum(x.var(ddof=0) / len(x) for x in (sac_m, oracle_m, sac_i, oracle_i)))
+    assert mde == pytest.approx(2.8 * analytic, rel=0.15)
+    _, lo0, hi0, _ = report_py.did(sac_m, sac_m + 0.5, sac_i, sac_i + 0.5)
+    assert lo0 <= 0 <= hi0
+
+    def cell(scores):
+        return {"seeds": list(range(len(scores))),
+                "clean": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1},
+                "confounded": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1}}
+    cells = {("iid_sac", "Reacher-v4"): cell(sac_i), ("iid_oracle", "Reacher-v4"): cell(oracle_i),
+             ("episodic_sac", "Reacher-v4"): cell(sac_m), ("episodic_oracle", "Reacher-v4"): cell(oracle_m),
+             ("episodic_sac_h4", "Reacher-v4"): cell(oracle_m + 1.0)}
+    md = "\n".join(report_py.map_markdown(cells))
+    row = next(line for line in md.splitlines() if line.startswith("| episodic | clean |"))
+    assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8 |" in row
+    h4 = next(line for line in md.splitlines() if line.startswith("| episodic_sac_h4 |"))
+    assert h4.count("1.00 [") >= 2  # above SAC and the oracle on every seed

@@ -102,6 +102,7 @@ BAD_INPUT = [
     (["--confounder", "ma", "--confounder-horizon", "-1"], "horizon H must be >= 0"),
     (["--confounder", "replace", "--confounder-prob", "1.5"], "prob (alpha) must lie in [0, 1]"),
     (["--eval-confounder-probs", "0.5", "2"], "--eval-confounder-probs must lie in [0, 1]"),
+    (["--history", "-1"], "--history must be >= 0"),
 ]
 DOSAC_BAD_INPUT = [
     (["--z-source", "prior"], "--z-source must be one of recon_self, recon_shuffled, buffer"),

@@ -1,0 +1,146 @@
+"""--history H: the agent's own last H transitions in its observation (confounding.History), outside the confounder,
+so that it records nominal actions; cleared at episode starts; in every script; resumed exactly; its LQ gains."""
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import experiment
+from confounding import LQ_ID, Confounder, History, make
+
+from conftest import TINY_FLAGS, read_summary, run_script
+from test_checkpoint import EXIT_INTERRUPTED, flags, interrupt, numbers
+
+
+def blocks(obs, n, m, length):
+    """obs split into (o_t, [(o_{t-k}, a_{t-k}, has_k) for k = 1..length])."""
+    past = obs[n:].reshape(length, n + m + 1)
+    return obs[:n], [(row[:n], row[n:n + m], row[-1]) for row in past]
+
+
+def test_observation_space_grows_as_stated():
+    """Test that H lags of (obs, action, mask) are appended: Hopper-v4 (11 obs, 3 actions) with H = 4 has
+    11 + 4 * 15 = 71 dimensions, the bounds of each block are the obs', the action box's and [0, 1]."""
+    env = make("Hopper-v4", Confounder("ar1", std=0.5, rho=0.8), seed=0, history=4)
+    space = env.observation_space
+    assert space.shape == (71,)
+    base, box = gym.make("Hopper-v4"), env.action_space
+    low = space.low[11:].reshape(4, 15)
+    high = space.high[11:].reshape(4, 15)
+    assert np.array_equal(low[:, :11], np.tile(base.observation_space.low, (4, 1)))
+    assert np.array_equal(low[:, 11:14], np.tile(box.low, (4, 1))) and np.array_equal(high[:, 11:14], np.tile(box.high, (4, 1)))
+    assert np.all(low[:, 14] == 0) and np.all(high[:, 14] == 1)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (71,) and space.contains(obs.astype(space.dtype))
+    assert make("Hopper-v4", Confounder("none")).observation_space.shape == (11,)  # history 0: unchanged
+
+
+def test_records_nominal_actions_not_executed_in_lag_order():
+    """Test that the wrapper sits outside the confounder: the action it records is the one the agent chose, not
+    the executed a + u (that would be the oracle), the observation beside it is the one the agent saw before that
+    action, lag 1 is the latest, and a lag with no past yet is all zeros with its mask 0."""
+    env = make("Pendulum-v1", Confounder("episodic", std=0.5, clip=False), seed=3, history=2)
+    n, m = 3, 1
+    obs0, _ = env.reset(seed=3)
+    current, past = blocks(obs0, n, m, 2)
+    assert all(np.all(o == 0) and np.all(a == 0) and has == 0 for o, a, has in past)
+    a0, a1 = np.array([0.25], np.float32), np.array([-0.5], np.float32)
+    obs1, *_, info1 = env.step(a0)
+    obs2, *_, info2 = env.step(a1)
+    assert not np.allclose(info2["executed_action"], a1)  # the bias is there: executed differs from nominal
+    _, past = blocks(obs2, n, m, 2)
+    assert np.allclose(past[0][1], a1) and np.allclose(past[1][1], a0)  # nominal, latest first
+    assert np.allclose(past[0][0], obs1[:n]) and np.allclose(past[1][0], current)
+    assert past[0][2] == 1 and past[1][2] == 1
+    _, past1 = blocks(obs1, n, m, 2)
+    assert past1[0][2] == 1 and past1[1][2] == 0 and np.all(past1[1][0] == 0)
+
+
+def test_cleared_at_episode_starts_under_same_step_autoreset():
+    """Test that in a SAME_STEP vector env the step that ends an episode returns the reset observation with an empty
+    history, while infos["final_obs"] keeps the ending episode's history (its masks 1) for the bootstrap."""
+    envs = gym.vector.SyncVectorEnv([lambda: make("Pendulum-v1", Confounder("ar1", std=0.3, rho=0.9), seed=0,
+                                                  history=2, max_episode_steps=3)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs.reset(seed=0)
+    for t in range(3):
+        obs, _, term, trunc, infos = envs.step(np.full((1, 1), 0.1 * (t + 1), np.float32))
+    assert trunc[0] and infos["_final_obs"][0]
+    _, past = blocks(obs[0], 3, 1, 2)
+    assert all(np.all(o == 0) and np.all(a == 0) and has == 0 for o, a, has in past)  # a new episode
+    _, final_past = blocks(infos["final_obs"][0], 3, 1, 2)
+    assert [has for *_, has in final_past] == [1, 1]
+    assert np.allclose([a for _, a, _ in final_past], [[0.3], [0.2]])
+    obs, *_ = envs.step(np.full((1, 1), 0.7, np.float32))
+    _, past = blocks(obs[0], 3, 1, 2)
+    assert np.allclose(past[0][1], 0.7) and past[0][2] == 1 and past[1][2] == 0
+
+
+def test_history_needs_a_flat_box_observation():
+    """Test that an observation that is not a 1-D Box is refused with a clear message."""
+    with pytest.raises(ValueError, match="1-D Box observation"):
+        History(gym.make("CarRacing-v3", continuous=True), 1)
+
+
+@pytest.mark.parametrize("script", TINY_FLAGS)
+def test_every_script_trains_and_evaluates_with_history(script, tmp_path):
+    """Test that every script builds its training envs with the history (its networks take the longer
+    observation) and evaluates with it: a script that left it out of either would fail at the first evaluation."""
+    run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "episodic",
+               "--confounder-std", "0.3", "--history", "2", "--run-name", "h", cwd=tmp_path)
+    summary = read_summary(tmp_path, "h")
+    assert summary["args"]["history"] == 2
+    assert np.isfinite(summary["eval"]["clean"]["mean"]) and np.isfinite(summary["eval"]["confounded"]["mean"])
+
+
+def test_history_run_resumes_to_identical_numbers(tmp_path):
+    """Test that a --history run stopped by SIGTERM resumes to the numbers of an uninterrupted one: the wrapper's
+    past transitions are in the checkpoint (without them the resumed episode would see an empty history)."""
+    script = "sac_continuous_action.py"
+    args = [*flags(script), "--history", "3"]
+    run_script(script, *args, "--run-name", "straight", cwd=tmp_path)
+    rc, err = interrupt(script, args, "run", tmp_path)
+    assert rc == EXIT_INTERRUPTED, err
+    proc = run_script(script, *args, "--run-name", "run", cwd=tmp_path)
+    assert "resuming from runs/run/checkpoint.pt" in proc.stderr
+    assert numbers(read_summary(tmp_path, "run")) == numbers(read_summary(tmp_path, "straight"))
+
+
+def test_lq_rollout_gains_agree_with_the_grid_for_a_memoryless_agent():
+    """Test that the gains along clean rollouts (an agent with history has no state grid) equal the grid gains of
+    lq_gains for a memoryless linear policy and critic (a = -1.3 s; greedy a = -0.7 s), with or without history
+    columns in the observation, and that a history agent's gains in lq_gains come from the rollouts."""
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(LQ_ID, rho=0.8, sigma=0.5)])
+    envs.reset(seed=0)
+    for _ in range(100):
+        envs.step(np.zeros((1, 1), np.float32))
+    policy = lambda x: -1.3 * x[:, :1]  # noqa: E731  (reads s_t only)
+    critic = lambda x, a: -((x[:, :1] + a - 0.3 * x[:, :1]) ** 2)[:, 0]  # noqa: E731  (argmax a = -0.7 s)
+    grid = experiment.lq_gains(policy, critic, envs)
+    assert grid["gain_source"] == "grid"
+    for history in (0, 3):
+        k_hat, k_critic = experiment.lq_rollout_gains(policy, critic, history, seed=1)
+        assert k_hat == pytest.approx(grid["k_hat"], abs=1e-5) and k_hat == pytest.approx(1.3, abs=1e-5)
+        assert k_critic == pytest.approx(grid["k_critic"], abs=0.006)
+    rolled = experiment.lq_gains(policy, critic, envs, history=3, seed=1)
+    assert rolled["gain_source"] == "rollouts" and rolled["k_hat"] == pytest.approx(1.3, abs=1e-5)
+    assert rolled["k_obs"] == grid["k_obs"]
+
+
+def test_lq_rollout_gain_is_the_slope_along_clean_rollouts():
+    """Test that for a policy that also reads the past (a = -s_t - 0.5 a_{t-1}, a_{t-1} its own last action) the
+    rollout gain is the least-squares slope of a_t on s_t over the visited states, computed here by hand."""
+    def policy(x):
+        return -x[:, :1] - 0.5 * x[:, 2:3]  # obs (s_t, s_{t-1}, a_{t-1}, has)
+
+    env = make(LQ_ID, Confounder("none"), history=1)
+    states, actions = [], []
+    for i in range(experiment.LQ_ROLLOUT_EPISODES):
+        obs, _ = env.reset(seed=2 + experiment.EVAL_SEED_OFFSET + i)
+        for _ in range(50):
+            a = policy(obs[None])[0]
+            states.append(obs[0])
+            actions.append(a[0])
+            obs, *_ = env.step(a)
+    expected = -np.polyfit(states, actions, 1)[0]
+    k_hat, _ = experiment.lq_rollout_gains(policy, None, 1, seed=2)
+    assert k_hat == pytest.approx(expected, rel=1e-9) and abs(k_hat - 1.0) > 0.01
