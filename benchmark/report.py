@@ -18,6 +18,7 @@ swept).
 """
 import argparse
 import json
+import re
 import shutil
 import sys
 import warnings
@@ -449,6 +450,91 @@ def band(ax, curves, label, color=None):
     ax.fill_between(grid, mean - se, mean + se, alpha=0.25, color=color)
 
 
+# one colour per method in every panel of every report (a cell's method is its label less its setting)
+METHOD_COLORS = {"sac": "#1f77b4", "oracle": "#2ca02c", "sac_qexec": "#2ca02c", "sac_qiv": "#d62728",
+                 "dosac": "#ff7f0e", "dosac_own": "#ffbb78", "dosac_shuffled": "#8c564b", "dosac_buffer": "#e377c2",
+                 "dosac_buffer_k4": "#7f7f7f", "dosac_buffer_bdexec": "#bcbd22", "dosac_qexec": "#17becf",
+                 "dosac_qiv": "#c49c94", "sac_h1": "#9467bd", "sac_h4": "#5b2c83", "sac_h16": "#c5b0d5",
+                 "sac_trained_clean": "#000000", "sac_paper_hp": "#aec7e8", "td3": "#98df8a", "ddpg": "#ff9896",
+                 "ppo": "#dbdb8d", "rpo": "#9edae5", "ace": "#f7b6d2"}
+# the methods a panel of curves shows first (at most PANEL_METHODS; the report's tables have every one)
+PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h4", "sac_qiv", "dosac", "sac_h16", "dosac_own",
+               "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer", "dosac_buffer_k4"]
+PANEL_METHODS = 6
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iid|ar1|episodic|none)_(.+)$")
+
+
+def split_label(label):
+    """(setting, method) of a cell label: confounded-lq's 'rho0.8_g0_sac' -> ('rho0.8_g0', 'sac'), mujoco-map's
+    'episodic_sac_h4' -> ('episodic', 'sac_h4'); a plain method name has no setting (None)."""
+    match = SETTING.match(label)
+    return (match.group(1), match.group(2)) if match else (None, label)
+
+
+def method_color(label):
+    return METHOD_COLORS.get(split_label(label)[1], "#7f7f7f")
+
+
+def panel_methods(methods):
+    """At most PANEL_METHODS of a panel's methods, in PANEL_ORDER (the others after, alphabetically)."""
+    rank = {m: i for i, m in enumerate(PANEL_ORDER)}
+    return sorted(methods, key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))[:PANEL_METHODS]
+
+
+def cell_plots(table_cells, out):
+    """The ConfoundedLQ-v0 figures, drawn from the report's cells (so also from a committed report.json):
+    lq_lambda.png, lambda's IQM and 95% interval per method, one panel per setting (the headline figure), and
+    lq_gains.png, the actor's gain k_hat over training (median over seeds), one panel per setting."""
+    lq = {m: c for (m, e), c in table_cells.items() if "lq" in c}
+    if not lq:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    settings = sorted({split_label(m)[0] for m in lq}, key=lambda x: (x is None, str(x)))
+    by_setting = {st: [m for m in lq if split_label(m)[0] == st] for st in settings}
+    defined = [st for st in settings if any(abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) >= 0.1 for m in by_setting[st])]
+    fig, axes = plt.subplots(1, len(defined), figsize=(3.2 * len(defined), 4.2), squeeze=False, sharex=True)
+    for ax, st in zip(axes[0], defined):  # lambda is undefined where nothing is confounded (k_obs = k_do)
+        rank = {m: i for i, m in enumerate(PANEL_ORDER)}
+        names = sorted(by_setting[st], key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))
+        for y, m in enumerate(names):
+            q = lq[m]["lq"]["lambda"]
+            if "iqm" not in q or abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) < 0.1:
+                continue  # lambda undefined where nothing is confounded
+            point, lo, hi = q["iqm"]
+            ax.errorbar([point], [y], xerr=[[point - lo], [hi - point]], fmt="o", color=method_color(m), capsize=3)
+        ax.set_yticks(range(len(names)), [split_label(m)[1] for m in names], fontsize=8)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.axvline(1.0, color="k", lw=0.8, ls="--")
+        ax.set_xlim(-1.0, 2.0)
+        ax.set_title(st, fontsize=9)
+        ax.set_xlabel("lambda, IQM [95% CI]")
+        ax.invert_yaxis()
+    fig.suptitle("ConfoundedLQ-v0: 0 deconfounded (solid), 1 confounded (dashed)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "lq_lambda.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(settings), figsize=(3.6 * len(settings), 3.4), squeeze=False, sharey=True)
+    for ax, st in zip(axes[0], settings):
+        for m in panel_methods(by_setting[st]):
+            points = [p for p in lq[m]["lq"]["periodic"] if "k_hat" in p]
+            ax.plot([p["step"] for p in points], [p["k_hat"] for p in points], marker=".", color=method_color(m),
+                    label=f"{split_label(m)[1]} (n={len(lq[m]['seeds'])})")
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.set_ylim(0.0, 2.5)
+        ax.set_title(st, fontsize=9)
+        ax.set_xlabel("environment steps")
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0][0].set_ylabel("k_hat, median over seeds (k_do = 1)")
+    fig.tight_layout()
+    fig.savefig(out / "lq_gains.png", dpi=110)
+    plt.close(fig)
+    return ["lq_lambda.png", "lq_gains.png"]
+
+
 def plots(runs, out):
     import matplotlib
 
@@ -457,12 +543,16 @@ def plots(runs, out):
 
     envs = sorted({r["env"] for r in runs})
     methods = sorted({r["method"] for r in runs})
-    colors = {m: f"C{i % 10}" for i, m in enumerate(methods)}  # one colour per method in every panel
     written = []
     rows = [("training return", None), ("evaluation, clean", "clean"), ("evaluation, confounded", "confounded")]
-    fig, axes = plt.subplots(3, len(envs), figsize=(4.5 * len(envs), 9), squeeze=False)
-    for j, env in enumerate(envs):
-        for m in methods:
+    # a column per env and setting (confounded-lq's rho / gamma, mujoco-map's confounder), at most PANEL_METHODS each
+    columns = [(env, st, panel_methods([m for m in methods if split_label(m)[0] == st and
+                                        any(r["env"] == env and r["method"] == m for r in runs)]))
+               for env in envs for st in sorted({split_label(r["method"])[0] for r in runs if r["env"] == env},
+                                                key=str)]
+    fig, axes = plt.subplots(3, len(columns), figsize=(4.5 * len(columns), 9), squeeze=False)
+    for j, (env, st, names) in enumerate(columns):
+        for m in names:
             group = [r for r in runs if r["env"] == env and r["method"] == m]
             for i, (_, key) in enumerate(rows):
                 if key is None:
@@ -470,39 +560,17 @@ def plots(runs, out):
                 else:
                     curves = [(np.array([p["step"] for p in r["summary"]["eval"].get("periodic", [])]),
                                np.array([p[key] for p in r["summary"]["eval"].get("periodic", [])])) for r in group]
-                band(axes[i][j], curves, m, colors[m])
-        axes[0][j].set_title(env)
+                band(axes[i][j], curves, split_label(m)[1], method_color(m))
+        axes[0][j].set_title(env if st is None else f"{env}, {st}")
         for i, (title, _) in enumerate(rows):
             axes[i][j].set_ylabel(title)
             axes[i][j].set_xlabel("environment steps")
-    for j in range(len(envs)):  # each env's methods named above its column
+    for j in range(len(columns)):  # each column's methods named above it
         axes[0][j].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "learning_curves.png", dpi=100)
     plt.close(fig)
     written.append("learning_curves.png")
-    lq_runs = [r for r in runs if "lq" in r["summary"]]
-    if lq_runs:  # the actor's and the critic's gains over training: median over seeds, interquartile band
-        fig, axes = plt.subplots(1, 2, figsize=(13, 5), squeeze=False)
-        for j, key in enumerate(("k_hat", "k_critic")):
-            for m in sorted({r["method"] for r in lq_runs}):
-                group = [r["summary"]["eval"]["periodic"] for r in lq_runs if r["method"] == m]
-                steps = sorted({p["step"] for g in group for p in g if p.get(key) is not None})
-                values = [[p[key] for g in group for p in g if p["step"] == step and p.get(key) is not None]
-                          for step in steps]
-                median = [np.median(v) for v in values]
-                axes[0][j].plot(steps, median, label=f"{m} (n={len(group)})")
-                axes[0][j].fill_between(steps, [np.percentile(v, 25) for v in values],
-                                        [np.percentile(v, 75) for v in values], alpha=0.15)
-            axes[0][j].axhline(1.0, color="k", lw=0.8, label="k_do = 1")
-            axes[0][j].set_ylim(0.0, 2.5)
-            axes[0][j].set_xlabel("environment steps")
-            axes[0][j].set_ylabel(f"{key} (median over seeds, interquartile band)")
-        axes[0][1].legend(fontsize=6, ncol=2)
-        fig.tight_layout()
-        fig.savefig(out / "lq_gains.png", dpi=100)
-        plt.close(fig)
-        written.append("lq_gains.png")
     for key, (field, label) in SWEEPS.items():
         if not any(r["summary"]["eval"].get(key) for r in runs):
             continue
@@ -511,7 +579,7 @@ def plots(runs, out):
             for m in methods:
                 group = [r["summary"]["eval"].get(key, []) for r in runs if r["env"] == env and r["method"] == m]
                 band(axes[0][j], [(np.array([p[field] for p in g]), np.array([p["mean"] for p in g]))
-                                  for g in group if g], m)
+                                  for g in group if g], m, method_color(m))
             axes[0][j].set_title(env)
             axes[0][j].set_xlabel(label)
             axes[0][j].set_ylabel("evaluation return")
@@ -526,8 +594,10 @@ def plots(runs, out):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", help="folders holding run folders with summary.json (searched recursively); "
+    p.add_argument("runs", nargs="*", help="folders holding run folders with summary.json (searched recursively); "
                    "a run in several is taken from the first")
+    p.add_argument("--replot", default=None, metavar="OUT", help="redraw the figures that need only the cells "
+                   "(lq_lambda.png, lq_gains.png) from OUT/report.json, a committed report whose runs are gone")
     p.add_argument("--out", default=None, help="where to write (default RUNS/report, of the first folder)")
     p.add_argument("--keep-runs", action="store_true", help="also copy what the report read of each run (summary.json "
                    "and events) to OUT/runs/RUN_NAME; pass OUT/runs again to a later report to include them")
@@ -537,6 +607,13 @@ def main(argv=None):
     p.add_argument("--baseline", action="append", default=[], help="a method that the others' probability of "
                    "improvement is computed against (repeatable; default sac)")
     args = p.parse_args(argv)
+    if args.replot:
+        saved = json.loads((Path(args.replot) / "report.json").read_text())
+        written = cell_plots({tuple(k.split("|")): c for k, c in saved.items()}, Path(args.replot))
+        print(f"{len(saved)} cells -> {args.replot}: {' '.join(written) or 'no figure drawn from cells'}")
+        return 0
+    if not args.runs:
+        p.error("give the run folders, or --replot OUT")
     runs = load_runs(*args.runs)
     if not runs:
         print(f"error: no finished run (summary.json with eval) under {' '.join(args.runs)}", file=sys.stderr)
@@ -546,7 +623,7 @@ def main(argv=None):
     table_cells = cells(runs)
     (out / "report.md").write_text(markdown(table_cells, " ".join(args.runs), args.command, args.baseline or ["sac"]))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
-    written = [] if args.no_plots else plots(runs, out)
+    written = [] if args.no_plots else plots(runs, out) + cell_plots(table_cells, out)
     if args.keep_runs:
         keep_runs(runs, out / "runs")
     print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")
