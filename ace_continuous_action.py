@@ -88,10 +88,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     dosac_arch: bool = False
     """the DoSAC paper's architecture instead of ACE's: 2 x 512, lr 1e-3, batch 256 (overrides those flags)"""
 
-    # What the critics learn from (README, "Where the bias lives")
+    # What the critics learn from (docs/dosac.md, "Where the bias lives")
     critic_action: str = "nominal"
     """the action the critics learn from: the agent's nominal a, or the executed a + u (info["executed_action"]; an
-    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives")"""
+    oracle on a simulator, exact where the actuator's output is measured: docs/dosac.md, "Where the bias lives")"""
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0):

@@ -1,7 +1,7 @@
 """Confounders and a known-answer environment: the science every script shares.
 
 - ``ConfoundedAction``: a gymnasium wrapper that sends ``a~_t = a_t + u_t`` to the environment, for the confounder
-  kinds in ``KINDS`` (``iid`` is the DoSAC paper's setting, section 5; see ``README.md`` for every kind's formula).
+  kinds in ``KINDS`` (``iid`` is the DoSAC paper's setting, section 5; see ``docs/confounders.md`` for every kind's formula).
 - ``ConfoundedLQEnv`` (registered as ``ConfoundedLQ-v0``): a linear-quadratic task with an AR(1) confounder inside
   whose deconfounded and confounded solutions are known in closed form (``lq_*`` functions).
 - ``History``: the agent's own last H transitions (observation, NOMINAL action, a has-past mask) appended to its

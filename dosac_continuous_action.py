@@ -6,7 +6,7 @@ Differs from ``sac_continuous_action.py`` in: a Backdoor Reconstructor p_phi(s_{
 Interventional Actor p_theta(a_t | s_t, s_{t-1}, a_{t-1}), actions drawn by Algorithm 1, log pi(a | do(s)) in the
 critic target, actor and alpha losses, a replay buffer that stores each transition's past, and the paper's
 hyper-parameters as defaults. ``--z-source`` chooses where the pseudo-past comes from: ``recon_self`` (the paper;
-the mixture then collapses to the observational policy, README "P1"), ``recon_shuffled`` or ``buffer`` (the
+the mixture then collapses to the observational policy, docs/dosac.md "P1"), ``recon_shuffled`` or ``buffer`` (the
 marginal the backdoor formula asks for).
 
     python dosac_continuous_action.py --env-id Hopper-v4 --total-timesteps 100000
@@ -86,10 +86,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     """M: with z source recon_shuffled or buffer, the deterministic action averages tanh(mean) over M fixed draws of
     z from that source (recon_self uses z = E_phi[z | s], the paper's)"""
 
-    # What the critics learn from (README, "Where the bias lives")
+    # What the critics learn from (docs/dosac.md, "Where the bias lives")
     critic_action: str = "nominal"
     """the action the critics learn from: the agent's nominal a; the executed a + u (info["executed_action"]; an
-    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives"); or iv, an
+    oracle on a simulator, exact where the actuator's output is measured: docs/dosac.md, "Where the bias lives"); or iv, an
     estimate of a + u with u hidden, the agent's own exploration draws as instruments (instruments.py)"""
     iv_lags: int = 0
     """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""

@@ -57,7 +57,7 @@ class PrecisionArgs:
     precision: str = "fp32"
     """fp32, or bf16: the networks' hidden layers in bf16 under autocast in the updates (fp32 master weights,
     optimizer state, targets, output layers, losses, log-densities and alpha; action selection and evaluation fp32).
-    Pays where bf16 matrix units exist (this CPU's AMX; CUDA from Ampere on): README, Speed"""
+    Pays where bf16 matrix units exist (this CPU's AMX; CUDA from Ampere on): docs/speed.md"""
 
 
 @dataclasses.dataclass
@@ -71,7 +71,7 @@ class RunArgs:
     cuda: bool = True
     """if toggled and a GPU is present, cuda is used"""
     torch_threads: int = 1
-    """torch CPU threads; 1 is the safe default beside other busy processes (see README, Speed)"""
+    """torch CPU threads; 1 is the safe default beside other busy processes (see docs/speed.md)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases (`pip install -e .[tracking]`)"""
     wandb_project_name: str = "dosac"

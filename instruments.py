@@ -1,7 +1,7 @@
 """The agent's own exploration draws as instruments: an estimate of the executed action when the actuator is hidden.
 
 Under an action confounder a~_t = a_t + u_t with u_t hidden, a critic fit on the nominal a_t learns the confounded
-E[u_t | s_t] as part of the dynamics (README, "Where the bias lives"); fit on the executed a~_t it is exact (the
+E[u_t | s_t] as part of the dynamics (docs/dosac.md, "Where the bias lives"); fit on the executed a~_t it is exact (the
 ``--critic-action executed`` oracle). This module estimates a~_t without seeing it, for ``--critic-action iv``.
 
 The draws d_t behind the agent's actions (SAC's N(0, 1) reparameterisation sample; the uniform action itself while

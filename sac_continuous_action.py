@@ -69,10 +69,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     autotune: bool = True
     """automatic tuning of the entropy coefficient"""
 
-    # What the critics learn from (README, "Where the bias lives")
+    # What the critics learn from (docs/dosac.md, "Where the bias lives")
     critic_action: str = "nominal"
     """the action the critics learn from: the agent's nominal a; the executed a + u (info["executed_action"]; an
-    oracle on a simulator, exact where the actuator's output is measured: README, "Where the bias lives"); or iv, an
+    oracle on a simulator, exact where the actuator's output is measured: docs/dosac.md, "Where the bias lives"); or iv, an
     estimate of a + u with u hidden, the agent's own exploration draws as instruments (instruments.py)"""
     iv_lags: int = 0
     """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""

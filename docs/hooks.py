@@ -1,12 +1,12 @@
 """mkdocs hooks (mkdocs.yml `hooks:`): the flag reference generated from the code, and the committed reports.
 
-- ``flags.md`` is written at build time from the ``Args`` dataclasses (each script's own fields, and the shared
+- ``flags.md`` is generated from the ``Args`` dataclasses (each script's own fields, and the shared
   ``experiment.RunArgs`` and ``experiment.PrecisionArgs``) and the docstring under each field, which tyro shows as
-  ``--help``: a flag added to a script is on the page at the next build, so the page cannot fall behind the code.
+  ``--help``; ``python docs/hooks.py`` rewrites it. The build stops when the committed page differs from what the
+  code gives (and a test fails), so a flag added to a script cannot be missing from the docs.
 - ``results/**`` (each experiment's ``report.md``, its notes and plots) joins the site under ``results/``, so that
   the results pages link the committed reports themselves rather than copies.
 
-``python docs/hooks.py`` prints the flags page.
 """
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ SHARED = [("experiment.py", "RunArgs", "Shared by every script"),
           ("experiment.py", "PrecisionArgs", "Precision (SAC, DoSAC, TD3, DDPG, ACE)")]
 
 
-def dataclass_fields(path: Path, name: str) -> list[tuple[str, str, str]]:
-    """(field, default as written, docstring) of each annotated field of class ``name`` in ``path``, in order."""
+def dataclass_fields(path: Path, name: str) -> list[tuple[str, str, str, str]]:
+    """(field, default as written, docstring, annotation) of each annotated field of class ``name`` in ``path``, in order."""
     tree = ast.parse(path.read_text())
     cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == name)
     out, body = [], cls.body
@@ -51,7 +51,7 @@ def table(rows) -> list[str]:
 
 def flags_page() -> str:
     lines = ["# Flags", "",
-             "Generated from the code at every build (`docs/hooks.py`): each script's `Args` and the docstring under "
+             "Generated from the code (`python docs/hooks.py`; the docs build and the tests check it is current): each script's `Args` and the docstring under "
              "each field, the text `--help` shows. Every script takes the shared flags; the tables below them list "
              "what each script adds. Booleans take `--flag` and `--no-flag`; tuples take several values "
              "(`--eval-confounder-stds 0.3 0.6`).", ""]
@@ -63,10 +63,19 @@ def flags_page() -> str:
     return "\n".join(lines)
 
 
+FLAGS_PAGE = ROOT / "docs" / "flags.md"
+
+
+def on_pre_build(config):
+    from mkdocs.exceptions import PluginError
+
+    if not FLAGS_PAGE.is_file() or FLAGS_PAGE.read_text() != flags_page():
+        raise PluginError("docs/flags.md is out of date with the scripts' Args: run python docs/hooks.py")
+
+
 def on_files(files, config):
     from mkdocs.structure.files import File
 
-    files.append(File.generated(config, "flags.md", content=flags_page()))
     for path in sorted((ROOT / "results").rglob("*")):
         if path.is_file() and path.suffix in (".md", ".png") and "runs" not in path.relative_to(ROOT).parts:
             files.append(File.generated(config, path.relative_to(ROOT).as_posix(), abs_src_path=str(path)))
@@ -74,4 +83,5 @@ def on_files(files, config):
 
 
 if __name__ == "__main__":
-    print(flags_page())
+    FLAGS_PAGE.write_text(flags_page())
+    print(f"wrote {FLAGS_PAGE.relative_to(ROOT)}")

@@ -359,7 +359,7 @@ def test_bf16_update_within_tolerance_of_fp32(module, k):
     batch, update_critics and update_actor (and DoSAC's update_reconstructor) with bf16 give losses, Q-values and
     log pi within 2% (of the largest value) of fp32 (measured: under 0.5%) and gradients within 10% in norm
     (measured: 0.1-6%, the worst the first layers' weights, whose batch sums cancel most), and leave the weights fp32;
-    whether that changes learning is the parity benchmark's question (README, Speed)."""
+    whether that changes learning is the parity benchmark's question (docs/speed.md)."""
     import copy
     torch.manual_seed(0)
     actor = module.InterventionalActor(ENV, 256) if module is dosac else module.Actor(ENV, 256)
