@@ -364,6 +364,7 @@ if __name__ == "__main__":
     wall_time = elapsed_before + time.time() - start_time
     fields = {
         "global_step": global_step,
+        "device": str(next(actor.parameters()).device),  # where the networks (and the batches they took) lived
         "wall_time": wall_time,
         "checkpoints": ckpt.report(),
         "sps": global_step / wall_time,

@@ -2,6 +2,7 @@
 import math
 
 import pytest
+import torch
 
 from conftest import TINY_FLAGS, assert_eval_finite, read_summary, run_script, scalar_tags
 
@@ -36,6 +37,7 @@ def test_smoke_reaches_every_path(script, workdir):
     assert len(steps) == 2 and steps[-1] == summary["global_step"]
     assert summary["train"]["episodes"] == 2 and all(math.isfinite(r) for r in summary["train"]["last_returns"])
     assert summary["eval"]["confounder"]["kind"] == "ar1"
+    assert summary["device"] == ("cuda:0" if torch.cuda.is_available() else "cpu")  # where the networks were
     assert (workdir / summary["model_path"]).is_file() and (workdir / summary["model_path"]).stat().st_size > 1000
     tags = scalar_tags(workdir, name)
     for tag in SHARED_TAGS + SCRIPTS[script]:
