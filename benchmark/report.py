@@ -352,8 +352,10 @@ def map_markdown(table_cells):
                 gap_iid = get("iid_oracle")[n]["mean"] - get("iid_sac")[n]["mean"]
                 verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
                 seeds = f"{len(sac['seeds'])}/{len(oracle['seeds'])}"
-                pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] "
-                             f"| {mde:.2f} | {verdict} |")
+                interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
+                if min(len(x["seeds"]) for x in (sac, oracle, get("iid_sac"), get("iid_oracle"))) < 2:
+                    interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
+                pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |")
         lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
                   "gap = oracle (SAC with --critic-action executed) minus SAC, each the mean over seeds of its runs' "
                   "mean evaluation return; the effect = the gap under the memory confounder minus the gap under iid "
@@ -535,6 +537,38 @@ def cell_plots(table_cells, out):
     return ["lq_lambda.png", "lq_gains.png"]
 
 
+def map_plot(table_cells, out):
+    """map_returns.png for the mujoco-map cells: per env and confounder a panel, each method's final return, clean
+    (filled) and under the noise (open), mean +- standard error over seeds."""
+    panels = sorted({(e, split_label(m)[0]) for m, e in table_cells if split_label(m)[0] in ("iid", *MEMORY_CONFOUNDERS)})
+    if not panels:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    rank = {m: i for i, m in enumerate(PANEL_ORDER)}
+    for ax, (e, st) in zip(axes[0], panels):
+        names = sorted([m for m, e2 in table_cells if e2 == e and split_label(m)[0] == st],
+                       key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))
+        for y, m in enumerate(names):
+            c = table_cells[(m, e)]
+            for name, face in (("clean", method_color(m)), ("confounded", "white")):
+                se = c[name]["se"] if np.isfinite(c[name]["se"]) else 0.0
+                ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=method_color(m), mfc=face, capsize=3)
+        ax.set_yticks(range(len(names)), [f"{split_label(m)[1]} (n={len(table_cells[(m, e)]['seeds'])})"
+                                          for m in names], fontsize=8)
+        ax.set_title(f"{e}, trained under {st}", fontsize=9)
+        ax.set_xlabel("final return: filled clean, open confounded")
+        ax.invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(out / "map_returns.png", dpi=110)
+    plt.close(fig)
+    return ["map_returns.png"]
+
+
 def plots(runs, out):
     import matplotlib
 
@@ -623,7 +657,7 @@ def main(argv=None):
     table_cells = cells(runs)
     (out / "report.md").write_text(markdown(table_cells, " ".join(args.runs), args.command, args.baseline or ["sac"]))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
-    written = [] if args.no_plots else plots(runs, out) + cell_plots(table_cells, out)
+    written = [] if args.no_plots else plots(runs, out) + cell_plots(table_cells, out) + map_plot(table_cells, out)
     if args.keep_runs:
         keep_runs(runs, out / "runs")
     print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")

@@ -354,7 +354,7 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert "runs/mujoco-map/logs/HalfCheetah-v4__iid_sac__1.log" in two[2]
 
 
-def test_difference_in_differences_and_its_table():
+def test_difference_in_differences_and_its_table(tmp_path):
     """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
     holds it and excludes 0 for a clear effect only, that the detectable effect is 2.8 bootstrap standard errors
     (near 2.8 times the analytic one), and that the table names each verdict and compares a history cell with its
@@ -381,3 +381,9 @@ def test_difference_in_differences_and_its_table():
     assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8 |" in row
     h4 = next(line for line in md.splitlines() if line.startswith("| episodic_sac_h4 |"))
     assert h4.count("1.00 [") >= 2  # above SAC and the oracle on every seed
+
+    assert report_py.split_label("episodic_sac_h4") == ("episodic", "sac_h4")
+    assert report_py.split_label("rho0.8_g0.9_dosac_buffer") == ("rho0.8_g0.9", "dosac_buffer")
+    assert report_py.split_label("sac_paper_hp") == (None, "sac_paper_hp")
+    assert report_py.method_color("iid_oracle") == report_py.method_color("rho0.5_g0_sac_qexec")  # one colour
+    assert report_py.map_plot(cells, tmp_path) == ["map_returns.png"] and (tmp_path / "map_returns.png").is_file()
