@@ -251,7 +251,8 @@ def lq_markdown(table_cells):
         return f"{point:.2f} [{lo:.2f}, {hi:.2f}]"
 
     lines = ["## ConfoundedLQ-v0: where the bias sits", "",
-             "k_hat: minus the slope of the deterministic action over states in [-1, 1]; k_critic: the same for the "
+             "k_hat: minus the slope of the deterministic action over states in [-1, 1] (for an agent with --history, "
+             "along clean rollouts: the summary's lq.gain_source); k_critic: the same for the "
              "critic's greedy action argmax_a min(Q1, Q2)(s, a); k_do = 1; k_obs = 1 + c, c the slope of u on s in "
              "each run's last 5000 training steps. lambda = (k - k_do) / (k_obs - k_do): 0 deconfounded, 1 "
              "confounded; mean and IQM over seeds, each with a 95% bootstrap interval (rliable). unstable: seeds "
