@@ -474,8 +474,20 @@ def split_label(label):
     return (match.group(1), match.group(2)) if match else (None, label)
 
 
+FALLBACK_COLORS = ["#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#31a354", "#756bb1",
+                   "#636363", "#e6550d"]
+
+
+def palette(labels):
+    """{label: colour}: each method's fixed colour (METHOD_COLORS), the same in every panel and report; methods
+    outside it take FALLBACK_COLORS in the order of their names, distinct within the report."""
+    unknown = sorted({split_label(m)[1] for m in labels} - set(METHOD_COLORS))
+    extra = {m: FALLBACK_COLORS[i % len(FALLBACK_COLORS)] for i, m in enumerate(unknown)}
+    return {m: METHOD_COLORS.get(split_label(m)[1]) or extra[split_label(m)[1]] for m in labels}
+
+
 def method_color(label):
-    return METHOD_COLORS.get(split_label(label)[1], "#7f7f7f")
+    return palette([label])[label]
 
 
 def panel_methods(methods):
@@ -497,6 +509,7 @@ def cell_plots(table_cells, out):
     import matplotlib.pyplot as plt
 
     settings = sorted({split_label(m)[0] for m in lq}, key=lambda x: (x is None, str(x)))
+    colors = palette(list(lq))
     by_setting = {st: [m for m in lq if split_label(m)[0] == st] for st in settings}
     defined = [st for st in settings if any(abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) >= 0.1 for m in by_setting[st])]
     fig, axes = plt.subplots(1, len(defined), figsize=(3.2 * len(defined), 4.2), squeeze=False, sharex=True)
@@ -508,7 +521,7 @@ def cell_plots(table_cells, out):
             if "iqm" not in q or abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) < 0.1:
                 continue  # lambda undefined where nothing is confounded
             point, lo, hi = q["iqm"]
-            ax.errorbar([point], [y], xerr=[[point - lo], [hi - point]], fmt="o", color=method_color(m), capsize=3)
+            ax.errorbar([point], [y], xerr=[[point - lo], [hi - point]], fmt="o", color=colors[m], capsize=3)
         ax.set_yticks(range(len(names)), [split_label(m)[1] for m in names], fontsize=8)
         ax.axvline(0.0, color="k", lw=0.8)
         ax.axvline(1.0, color="k", lw=0.8, ls="--")
@@ -524,7 +537,7 @@ def cell_plots(table_cells, out):
     for ax, st in zip(axes[0], settings):
         for m in panel_methods(by_setting[st]):
             points = [p for p in lq[m]["lq"]["periodic"] if "k_hat" in p]
-            ax.plot([p["step"] for p in points], [p["k_hat"] for p in points], marker=".", color=method_color(m),
+            ax.plot([p["step"] for p in points], [p["k_hat"] for p in points], marker=".", color=colors[m],
                     label=f"{split_label(m)[1]} (n={len(lq[m]['seeds'])})")
         ax.axhline(1.0, color="k", lw=0.8)
         ax.set_ylim(0.0, 2.5)
@@ -550,15 +563,16 @@ def map_plot(table_cells, out):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    colors = palette([m for m, _ in table_cells])
     rank = {m: i for i, m in enumerate(PANEL_ORDER)}
     for ax, (e, st) in zip(axes[0], panels):
         names = sorted([m for m, e2 in table_cells if e2 == e and split_label(m)[0] == st],
                        key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))
         for y, m in enumerate(names):
             c = table_cells[(m, e)]
-            for name, face in (("clean", method_color(m)), ("confounded", "white")):
+            for name, face in (("clean", colors[m]), ("confounded", "white")):
                 se = c[name]["se"] if np.isfinite(c[name]["se"]) else 0.0
-                ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=method_color(m), mfc=face, capsize=3)
+                ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=colors[m], mfc=face, capsize=3)
         ax.set_yticks(range(len(names)), [f"{split_label(m)[1]} (n={len(table_cells[(m, e)]['seeds'])})"
                                           for m in names], fontsize=8)
         ax.set_title(f"{e}, trained under {st}", fontsize=9)
@@ -578,6 +592,7 @@ def plots(runs, out):
 
     envs = sorted({r["env"] for r in runs})
     methods = sorted({r["method"] for r in runs})
+    colors = palette(methods)
     written = []
     rows = [("training return", None), ("evaluation, clean", "clean"), ("evaluation, confounded", "confounded")]
     # a column per env and setting (confounded-lq's rho / gamma, mujoco-map's confounder), at most PANEL_METHODS each
@@ -595,7 +610,7 @@ def plots(runs, out):
                 else:
                     curves = [(np.array([p["step"] for p in r["summary"]["eval"].get("periodic", [])]),
                                np.array([p[key] for p in r["summary"]["eval"].get("periodic", [])])) for r in group]
-                band(axes[i][j], curves, split_label(m)[1], method_color(m))
+                band(axes[i][j], curves, split_label(m)[1], colors[m])
         axes[0][j].set_title(env if st is None else f"{env}, {st}")
         for i, (title, _) in enumerate(rows):
             axes[i][j].set_ylabel(title)
@@ -614,7 +629,7 @@ def plots(runs, out):
             for m in methods:
                 group = [r["summary"]["eval"].get(key, []) for r in runs if r["env"] == env and r["method"] == m]
                 band(axes[0][j], [(np.array([p[field] for p in g]), np.array([p["mean"] for p in g]))
-                                  for g in group if g], m, method_color(m))
+                                  for g in group if g], m, colors[m])
             axes[0][j].set_title(env)
             axes[0][j].set_xlabel(label)
             axes[0][j].set_ylabel("evaluation return")
