@@ -478,6 +478,17 @@ FALLBACK_COLORS = ["#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182
                    "#636363", "#e6550d"]
 
 
+DISPLAY = {"sac_qexec": "oracle (SAC, critic on a + u)", "oracle": "oracle (SAC, critic on a + u)",
+           "dosac_qexec": "DoSAC, critic on a + u", "sac_qiv": "SAC, iv critic (u hidden)", "sac_h1": "SAC, history 1",
+           "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)"}
+
+
+def display(label):
+    """A method's name on a figure: DISPLAY's words where it has them, else the cell's method."""
+    method = split_label(label)[1]
+    return DISPLAY.get(method, method)
+
+
 def palette(labels):
     """{label: colour}: each method's fixed colour (METHOD_COLORS), the same in every panel and report; methods
     outside it take FALLBACK_COLORS in the order of their names, distinct within the report."""
@@ -522,7 +533,7 @@ def cell_plots(table_cells, out):
                 continue  # lambda undefined where nothing is confounded
             point, lo, hi = q["iqm"]
             ax.errorbar([point], [y], xerr=[[point - lo], [hi - point]], fmt="o", color=colors[m], capsize=3)
-        ax.set_yticks(range(len(names)), [split_label(m)[1] for m in names], fontsize=8)
+        ax.set_yticks(range(len(names)), [display(m) for m in names], fontsize=8)
         ax.axvline(0.0, color="k", lw=0.8)
         ax.axvline(1.0, color="k", lw=0.8, ls="--")
         ax.set_xlim(-1.0, 2.0)
@@ -538,7 +549,7 @@ def cell_plots(table_cells, out):
         for m in panel_methods(by_setting[st]):
             points = [p for p in lq[m]["lq"]["periodic"] if "k_hat" in p]
             ax.plot([p["step"] for p in points], [p["k_hat"] for p in points], marker=".", color=colors[m],
-                    label=f"{split_label(m)[1]} (n={len(lq[m]['seeds'])})")
+                    label=f"{display(m)} (n={len(lq[m]['seeds'])})")
         ax.axhline(1.0, color="k", lw=0.8)
         ax.set_ylim(0.0, 2.5)
         ax.set_title(st, fontsize=9)
@@ -573,7 +584,7 @@ def map_plot(table_cells, out):
             for name, face in (("clean", colors[m]), ("confounded", "white")):
                 se = c[name]["se"] if np.isfinite(c[name]["se"]) else 0.0
                 ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=colors[m], mfc=face, capsize=3)
-        ax.set_yticks(range(len(names)), [f"{split_label(m)[1]} (n={len(table_cells[(m, e)]['seeds'])})"
+        ax.set_yticks(range(len(names)), [f"{display(m)} (n={len(table_cells[(m, e)]['seeds'])})"
                                           for m in names], fontsize=8)
         ax.set_title(f"{e}, trained under {st}", fontsize=9)
         ax.set_xlabel("final return: filled clean, open confounded")
@@ -610,7 +621,7 @@ def plots(runs, out):
                 else:
                     curves = [(np.array([p["step"] for p in r["summary"]["eval"].get("periodic", [])]),
                                np.array([p[key] for p in r["summary"]["eval"].get("periodic", [])])) for r in group]
-                band(axes[i][j], curves, split_label(m)[1], colors[m])
+                band(axes[i][j], curves, display(m), colors[m])
         axes[0][j].set_title(env if st is None else f"{env}, {st}")
         for i, (title, _) in enumerate(rows):
             axes[i][j].set_ylabel(title)
@@ -646,8 +657,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="*", help="folders holding run folders with summary.json (searched recursively); "
                    "a run in several is taken from the first")
-    p.add_argument("--replot", default=None, metavar="OUT", help="redraw the figures that need only the cells "
-                   "(lq_lambda.png, lq_gains.png) from OUT/report.json, a committed report whose runs are gone")
+    p.add_argument("--replot", nargs="+", default=None, metavar="OUT", help="redraw the figures that need only the "
+                   "cells (lq_lambda.png, lq_gains.png) into OUT from OUT/report.json, a committed report whose runs are "
+                   "gone, and the report.json of each further folder named (their cells beside OUT's)")
     p.add_argument("--out", default=None, help="where to write (default RUNS/report, of the first folder)")
     p.add_argument("--keep-runs", action="store_true", help="also copy what the report read of each run (summary.json "
                    "and events) to OUT/runs/RUN_NAME; pass OUT/runs again to a later report to include them")
@@ -658,9 +670,11 @@ def main(argv=None):
                    "improvement is computed against (repeatable; default sac)")
     args = p.parse_args(argv)
     if args.replot:
-        saved = json.loads((Path(args.replot) / "report.json").read_text())
-        written = cell_plots({tuple(k.split("|")): c for k, c in saved.items()}, Path(args.replot))
-        print(f"{len(saved)} cells -> {args.replot}: {' '.join(written) or 'no figure drawn from cells'}")
+        saved = {}
+        for folder in reversed(args.replot):  # a cell in several reports is taken from the first named
+            saved |= json.loads((Path(folder) / "report.json").read_text())
+        written = cell_plots({tuple(k.split("|")): c for k, c in saved.items()}, Path(args.replot[0]))
+        print(f"{len(saved)} cells -> {args.replot[0]}: {' '.join(written) or 'no figure drawn from cells'}")
         return 0
     if not args.runs:
         p.error("give the run folders, or --replot OUT")
