@@ -11,6 +11,7 @@ hooks:
   - docs/hooks.py
 exclude_docs: |
   hooks.py
+  __pycache__/
 # the committed reports (docs/hooks.py adds them) are reached through the results page's links
 not_in_nav: |
   /results/**
