@@ -501,10 +501,15 @@ def method_color(label):
     return palette([label])[label]
 
 
-def panel_methods(methods):
-    """At most PANEL_METHODS of a panel's methods, in PANEL_ORDER (the others after, alphabetically)."""
+def in_panel_order(labels):
+    """The labels in PANEL_ORDER of their methods (the others after, alphabetically)."""
     rank = {m: i for i, m in enumerate(PANEL_ORDER)}
-    return sorted(methods, key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))[:PANEL_METHODS]
+    return sorted(labels, key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))
+
+
+def panel_methods(methods):
+    """At most PANEL_METHODS of a panel's methods, in PANEL_ORDER."""
+    return in_panel_order(methods)[:PANEL_METHODS]
 
 
 def cell_plots(table_cells, out):
@@ -525,8 +530,7 @@ def cell_plots(table_cells, out):
     defined = [st for st in settings if any(abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) >= 0.1 for m in by_setting[st])]
     fig, axes = plt.subplots(1, len(defined), figsize=(3.2 * len(defined), 4.2), squeeze=False, sharex=True)
     for ax, st in zip(axes[0], defined):  # lambda is undefined where nothing is confounded (k_obs = k_do)
-        rank = {m: i for i, m in enumerate(PANEL_ORDER)}
-        names = sorted(by_setting[st], key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))
+        names = in_panel_order(by_setting[st])
         for y, m in enumerate(names):
             q = lq[m]["lq"]["lambda"]
             if "iqm" not in q or abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) < 0.1:
@@ -575,10 +579,8 @@ def map_plot(table_cells, out):
 
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
     colors = palette([m for m, _ in table_cells])
-    rank = {m: i for i, m in enumerate(PANEL_ORDER)}
     for ax, (e, st) in zip(axes[0], panels):
-        names = sorted([m for m, e2 in table_cells if e2 == e and split_label(m)[0] == st],
-                       key=lambda m: (rank.get(split_label(m)[1], len(rank)), m))
+        names = in_panel_order([m for m, e2 in table_cells if e2 == e and split_label(m)[0] == st])
         for y, m in enumerate(names):
             c = table_cells[(m, e)]
             for name, face in (("clean", colors[m]), ("confounded", "white")):
