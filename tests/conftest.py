@@ -2,11 +2,17 @@
 import json
 import math
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+import forkrun
+
+# one torch thread in the test processes too, as in the scripts: with two workers on two cores, a second thread
+# beside a busy process makes in-process training (DoSAC's closed-form fits) several times slower
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -31,11 +37,10 @@ TINY_FLAGS = {
 
 
 def run_script(script, *flags, cwd, check=True, timeout=600, path=()):
-    """Runs `python script flags...` in `cwd` with one torch thread (and the folders `path` importable); returns the
-    CompletedProcess."""
+    """Runs `python script flags...` in `cwd` with one torch thread (and the folders `path` importable), in a process
+    forked from a server with torch imported (tests/forkrun.py); returns the CompletedProcess."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([str(ROOT), *map(str, path)]))
-    proc = subprocess.run([sys.executable, str(ROOT / script), *map(str, flags)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = forkrun.run(str(ROOT / script), [*map(str, flags)], cwd=cwd, env=env, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc

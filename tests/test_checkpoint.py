@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 import checkpoints
+import forkrun
 
 from conftest import ROOT, TINY_FLAGS, read_summary, run_script
 from test_benchmark import SWEEP, sweep
@@ -39,8 +40,7 @@ def interrupt(script, args, run_name, cwd, sig=signal.SIGTERM, marker="checkpoin
     process's exit status and stderr (the events file, written once the signal handlers are in place, marks a
     run under way)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, str(ROOT / script), *args, "--run-name", run_name], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = forkrun.start(str(ROOT / script), [*args, "--run-name", run_name], cwd, env)
     folder = Path(cwd) / "runs" / run_name
     deadline = time.time() + 120
     while not any(folder.glob(marker)) and proc.poll() is None and time.time() < deadline:
