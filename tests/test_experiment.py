@@ -13,13 +13,13 @@ import threading
 import pytest
 
 import experiment
-from conftest import ROOT, TINY_FLAGS
+from conftest import ROOT, TINY_FLAGS, run_script
 
 SCRIPTS = ["sac", "dosac", "td3", "ddpg", "ppo", "rpo", "ace"]
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_every_script_takes_the_shared_flags_with_the_same_defaults(name):
+def test_every_script_takes_the_shared_flags_with_the_same_defaults(name, tmp_path, monkeypatch):
     """Test that each script's Args inherits RunArgs without overriding a shared default, and that its --help lists
     every shared flag (tyro keeps inherited fields as flat --flags)."""
     args_cls = importlib.import_module(f"{name}_continuous_action").Args
@@ -27,8 +27,8 @@ def test_every_script_takes_the_shared_flags_with_the_same_defaults(name):
     ours = {f.name: f for f in dataclasses.fields(args_cls)}
     for f in dataclasses.fields(experiment.RunArgs):
         assert ours[f.name].default == f.default and ours[f.name].type == f.type, f.name
-    proc = subprocess.run([sys.executable, str(ROOT / f"{name}_continuous_action.py"), "--help"], capture_output=True,
-                          text=True, env=dict(os.environ, COLUMNS="200"), timeout=120)
+    monkeypatch.setenv("COLUMNS", "200")  # tyro wraps --help to the terminal's width
+    proc = run_script(f"{name}_continuous_action.py", "--help", cwd=tmp_path)
     assert proc.returncode == 0
     for f in dataclasses.fields(experiment.RunArgs):
         assert f"--{f.name.replace('_', '-')}" in proc.stdout, f.name

@@ -206,3 +206,19 @@ def test_bf16_runs_and_the_summary_says_so(script, workdir):
     except OSError:
         flags = []
     assert units["cpu_amx_bf16"] == ("amx_bf16" in flags) and units["cpu_avx512_bf16"] == ("avx512_bf16" in flags)
+
+
+def test_a_forked_run_is_a_fresh_interpreters_run(workdir, tmp_path, monkeypatch):
+    """Test the harness (tests/forkrun.py): a script forked from the preloaded server gives the same numbers, exit
+    status and error line as in a fresh interpreter, for a run and for bad input."""
+    flags = [*TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Pendulum-v1", "--eval-frequency", "0"]
+    results = {}
+    for mode in ("0", "1"):
+        monkeypatch.setenv("DOSAC_TEST_SUBPROCESS", mode)
+        run_script("sac_continuous_action.py", *flags, "--run-name", f"mode_{mode}", cwd=workdir)
+        bad = run_script("sac_continuous_action.py", "--env-id", "Pendulum-v1", "--confounder-std", "-1", cwd=tmp_path,
+                         check=False)
+        summary = read_summary(workdir, f"mode_{mode}")
+        results[mode] = summary["train"], summary["eval"]["clean"], summary["eval"]["sweep"], bad.returncode, bad.stderr
+    assert results["0"] == results["1"]
+    assert results["0"][3] == 2 and results["0"][4].startswith("error: --confounder: confounder std must be")
