@@ -478,7 +478,7 @@ FALLBACK_COLORS = ["#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182
                    "#636363", "#e6550d"]
 
 
-DISPLAY = {"sac_qexec": "oracle (SAC, critic on a + u)", "oracle": "oracle (SAC, critic on a + u)",
+DISPLAY = {"sac": "SAC", "sac_qexec": "oracle (critic on a + u)", "oracle": "oracle (critic on a + u)",
            "dosac_qexec": "DoSAC, critic on a + u", "sac_qiv": "SAC, iv critic (u hidden)", "sac_h1": "SAC, history 1",
            "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)"}
 
@@ -569,7 +569,9 @@ def cell_plots(table_cells, out):
 def map_plot(table_cells, out):
     """map_returns.png for the mujoco-map cells: per env and confounder a panel, each method's final return, clean
     (filled) and under the noise (open), mean +- standard error over seeds."""
-    panels = sorted({(e, split_label(m)[0]) for m, e in table_cells if split_label(m)[0] in ("iid", *MEMORY_CONFOUNDERS)})
+    kinds = ("iid", *MEMORY_CONFOUNDERS)  # the control first
+    panels = sorted({(e, split_label(m)[0]) for m, e in table_cells if split_label(m)[0] in kinds},
+                    key=lambda p: (p[0], kinds.index(p[1])))
     if not panels:
         return []
     import matplotlib
@@ -577,20 +579,25 @@ def map_plot(table_cells, out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    # one row per method in every panel (a shared axis, its names once, on the left)
+    names = in_panel_order({m for m, e in table_cells if (e, split_label(m)[0]) in panels})
+    rows = list(dict.fromkeys(display(m) for m in names))
+    fig, axes = plt.subplots(1, len(panels), figsize=(1.6 + 3.0 * len(panels), 0.9 + 0.38 * len(rows)),
+                             sharey=True, squeeze=False)
     colors = palette([m for m, _ in table_cells])
     for ax, (e, st) in zip(axes[0], panels):
-        names = in_panel_order([m for m, e2 in table_cells if e2 == e and split_label(m)[0] == st])
-        for y, m in enumerate(names):
-            c = table_cells[(m, e)]
+        for m in [m for m in names if (m, e) in table_cells and split_label(m)[0] == st]:
+            c, y = table_cells[(m, e)], rows.index(display(m))
             for name, face in (("clean", colors[m]), ("confounded", "white")):
                 se = c[name]["se"] if np.isfinite(c[name]["se"]) else 0.0
                 ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=colors[m], mfc=face, capsize=3)
-        ax.set_yticks(range(len(names)), [f"{display(m)} (n={len(table_cells[(m, e)]['seeds'])})"
-                                          for m in names], fontsize=8)
+            ax.annotate(f"n={len(c['seeds'])}", (c["clean"]["mean"], y), textcoords="offset points", xytext=(0, 5),
+                        ha="center", fontsize=7, color="0.35")
         ax.set_title(f"{e}, trained under {st}", fontsize=9)
-        ax.set_xlabel("final return: filled clean, open confounded")
-        ax.invert_yaxis()
+        ax.set_xlabel("return: filled clean, open noisy", fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0][0].set_yticks(range(len(rows)), rows, fontsize=8)
+    axes[0][0].set_ylim(len(rows) - 0.5, -0.5)
     fig.tight_layout()
     fig.savefig(out / "map_returns.png", dpi=110)
     plt.close(fig)
@@ -660,7 +667,7 @@ def main(argv=None):
     p.add_argument("runs", nargs="*", help="folders holding run folders with summary.json (searched recursively); "
                    "a run in several is taken from the first")
     p.add_argument("--replot", nargs="+", default=None, metavar="OUT", help="redraw the figures that need only the "
-                   "cells (lq_lambda.png, lq_gains.png) into OUT from OUT/report.json, a committed report whose runs are "
+                   "cells (lq_lambda.png, lq_gains.png, map_returns.png) into OUT from OUT/report.json, a committed report whose runs are "
                    "gone, and the report.json of each further folder named (their cells beside OUT's)")
     p.add_argument("--out", default=None, help="where to write (default RUNS/report, of the first folder)")
     p.add_argument("--keep-runs", action="store_true", help="also copy what the report read of each run (summary.json "
@@ -675,7 +682,8 @@ def main(argv=None):
         saved = {}
         for folder in reversed(args.replot):  # a cell in several reports is taken from the first named
             saved |= json.loads((Path(folder) / "report.json").read_text())
-        written = cell_plots({tuple(k.split("|")): c for k, c in saved.items()}, Path(args.replot[0]))
+        cells = {tuple(k.split("|")): c for k, c in saved.items()}
+        written = cell_plots(cells, Path(args.replot[0])) + map_plot(cells, Path(args.replot[0]))
         print(f"{len(saved)} cells -> {args.replot[0]}: {' '.join(written) or 'no figure drawn from cells'}")
         return 0
     if not args.runs:
