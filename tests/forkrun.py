@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import traceback
+from pathlib import Path
 
 PRELOAD = ["numpy", "torch", "torch._dynamo", "torch.utils.tensorboard", "gymnasium", "tyro", "forkrun"]
 
@@ -92,7 +93,7 @@ class Child:
             self._proc.join()
             raise subprocess.TimeoutExpired(self.args, timeout)
         # a child that died before it took its streams (in multiprocessing's start-up) leaves none
-        out, err = (open(path).read() if os.path.exists(path) else "" for path in self._paths)
+        out, err = (Path(path).read_text() if os.path.exists(path) else "" for path in self._paths)
         self._streams.cleanup()
         return out, err
 
