@@ -682,8 +682,8 @@ def main(argv=None):
         saved = {}
         for folder in reversed(args.replot):  # a cell in several reports is taken from the first named
             saved |= json.loads((Path(folder) / "report.json").read_text())
-        cells = {tuple(k.split("|")): c for k, c in saved.items()}
-        written = cell_plots(cells, Path(args.replot[0])) + map_plot(cells, Path(args.replot[0]))
+        saved_cells = {tuple(k.split("|")): c for k, c in saved.items()}
+        written = cell_plots(saved_cells, Path(args.replot[0])) + map_plot(saved_cells, Path(args.replot[0]))
         print(f"{len(saved)} cells -> {args.replot[0]}: {' '.join(written) or 'no figure drawn from cells'}")
         return 0
     if not args.runs:
