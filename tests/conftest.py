@@ -126,3 +126,16 @@ def assert_eval_finite(summary, sweep_stds=(0.3, 1.2)):
 @pytest.fixture(scope="session")
 def workdir(tmp_path_factory):
     return tmp_path_factory.mktemp("runs")
+
+
+# module-scoped set-ups that several tests read (uninterrupted reference runs, a sweep, a closed-form fit)
+SHARED_SETUPS = ("straight", "tiny_sweep", "linear_gaussian")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under `-n 2 --dist loadgroup` the tests spread one by one over both workers, except that the tests reading
+    one of SHARED_SETUPS run in one worker, so that none is built twice (xdist_group marks)."""
+    for item in items:
+        for name in SHARED_SETUPS:
+            if name in getattr(item, "fixturenames", ()):
+                item.add_marker(pytest.mark.xdist_group(name))
