@@ -17,6 +17,7 @@ Fig. 3) and the sensitivity curves over noise scales (Fig. 4; and over the ma ho
 swept).
 """
 import argparse
+import contextlib
 import json
 import re
 import shutil
@@ -77,13 +78,26 @@ def mean_se(values):
 REPS = 2000  # bootstrap resamples; a fixed seed makes the report reproducible
 
 
+@contextlib.contextmanager
+def global_rng_seeded(seed):
+    """numpy's global RNG seeded for a block, then put back as it was. rliable 1.2's StratifiedBootstrap draws its
+    resampled indices with np.random.choice (rliable/library.py, update_indices), not from the random_state it is
+    given, so without this its intervals differ from run to run."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def _interval(values, aggregate, reps=REPS, seed=0):
     """An aggregate of the seeds' scores and its 95% percentile stratified-bootstrap interval, by rliable (Agarwal et
     al. 2021; one task: the stratified bootstrap resamples the seeds)."""
     from rliable import library as rly
 
     scores = {"x": np.asarray(values, dtype=float).reshape(-1, 1)}  # (runs, tasks)
-    with warnings.catch_warnings():  # arch's notice about its future default generator
+    with warnings.catch_warnings(), global_rng_seeded(seed):  # arch's notice about its future default generator
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(scores, lambda x: np.array([aggregate(x)]), reps=reps,
                                                random_state=np.random.RandomState(seed))
@@ -111,7 +125,7 @@ def improvement(x, y, reps=REPS, seed=0):
     from rliable import metrics
 
     pair = {"x,y": (np.asarray(x, dtype=float).reshape(-1, 1), np.asarray(y, dtype=float).reshape(-1, 1))}
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), global_rng_seeded(seed):
         warnings.simplefilter("ignore", FutureWarning)
         point, ci = rly.get_interval_estimates(pair, metrics.probability_of_improvement, reps=reps,
                                                random_state=np.random.RandomState(seed))
@@ -324,13 +338,13 @@ def did(sac_mem, oracle_mem, sac_iid, oracle_iid, reps=REPS, seed=0):
 
 def map_markdown(table_cells):
     """The mujoco-map's tables, per env and memory confounder c: each c_method against c_sac and c_oracle
-    (probability of improvement, clean and confounded), and the difference-in-differences of ``did`` with the
-    iid cells as the control."""
+    (probability of improvement, clean and confounded), and, where the iid cells are there as the control, the
+    difference-in-differences of ``did``."""
     lines = []
     for e in sorted({e for _, e in table_cells}):
         get = lambda m: table_cells.get((m, e))  # noqa: E731
-        if get("iid_sac") is None or get("iid_oracle") is None:
-            continue
+        # the iid cells are the effect's control; without them the method rows still compare with SAC and the oracle
+        control = get("iid_sac") is not None and get("iid_oracle") is not None
         rows, pairs = [], []
         for c in ("iid", *MEMORY_CONFOUNDERS):
             sac, oracle = get(f"{c}_sac"), get(f"{c}_oracle")
@@ -344,7 +358,7 @@ def map_markdown(table_cells):
                 rows.append(f"| {m} | {len(cell['seeds'])} | {cell['clean']['mean']:.2f} ± {cell['clean']['se']:.2f} "
                             f"| {cell['confounded']['mean']:.2f} ± {cell['confounded']['se']:.2f} | "
                             + " | ".join(f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in ps) + " |")
-            if c == "iid":
+            if c == "iid" or not control:
                 continue
             for n in ("clean", "confounded"):
                 d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], get("iid_sac")[n]["scores"],
@@ -357,14 +371,15 @@ def map_markdown(table_cells):
                 if min(len(x["seeds"]) for x in (sac, oracle, get("iid_sac"), get("iid_oracle"))) < 2:
                     interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
                 pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |")
-        lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
-                  "gap = oracle (SAC with --critic-action executed) minus SAC, each the mean over seeds of its runs' "
-                  "mean evaluation return; the effect = the gap under the memory confounder minus the gap under iid "
-                  "noise of the same std (what learning on the executed action gives anyway). 95% percentile "
-                  "bootstrap interval over the four cells' seeds, resampled independently; detectable: the "
-                  "smallest effect these seeds would detect (2.8 bootstrap standard errors: 5% test, 80% power).", "",
-                  "| confounder | evaluation | seeds (SAC/oracle) | gap | gap under iid | effect [95% CI] | detectable "
-                  "| |", "|---|---|---|---|---|---|---|---|", *pairs, ""]
+        if pairs:
+            lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
+                      "gap = oracle (SAC with --critic-action executed) minus SAC, each the mean over seeds of its runs' "
+                      "mean evaluation return; the effect = the gap under the memory confounder minus the gap under iid "
+                      "noise of the same std (what learning on the executed action gives anyway). 95% percentile "
+                      "bootstrap interval over the four cells' seeds, resampled independently; detectable: the "
+                      "smallest effect these seeds would detect (2.8 bootstrap standard errors: 5% test, 80% power).", "",
+                      "| confounder | evaluation | seeds (SAC/oracle) | gap | gap under iid | effect [95% CI] | detectable "
+                      "| |", "|---|---|---|---|---|---|---|---|", *pairs, ""]
         if rows:
             lines += [f"## {e}: each method against SAC and the oracle under the same confounder", "",
                       "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "

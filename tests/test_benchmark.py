@@ -319,6 +319,25 @@ def test_bf16_parity_experiment_pairs_precisions_with_budgets_of_their_own(tmp_p
     assert all("--total-timesteps 2000" in line for line in short.stdout.splitlines()[1:])
 
 
+def test_report_intervals_depend_on_their_seed_only():
+    """Test that the report's rliable intervals (IQM, mean, probability of improvement) are the same whatever state
+    numpy's global RNG is in (rliable's bootstrap draws from it), that they still follow their own seed, and that
+    the global RNG is left as it was."""
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(0.0, 1.0, 8), rng.normal(0.5, 1.0, 8)
+
+    def intervals(seed=0):
+        return [report_py.iqm_ci(x, reps=200, seed=seed), report_py.mean_ci(x, reps=200, seed=seed),
+                report_py.improvement(x, y, reps=200, seed=seed)]
+
+    np.random.seed(7)
+    first, after = intervals(), np.random.random()
+    np.random.seed(8)
+    assert intervals() == first and intervals(seed=1) != first
+    np.random.seed(7)
+    assert np.random.random() == after  # the calls left the global stream where it was
+
+
 def test_parity_table_pairs_seeds_and_bounds_the_difference():
     """Test that the report's fp32-vs-bf16 table takes each seed's pair, and that its interval holds the paired mean
     difference and excludes 0 only for a consistent shift."""
@@ -358,7 +377,7 @@ def test_difference_in_differences_and_its_table(tmp_path):
     """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
     holds it and excludes 0 for a clear effect only, that the detectable effect is 2.8 bootstrap standard errors
     (near 2.8 times the analytic one), and that the table names each verdict and compares a history cell with its
-    confounder's SAC and oracle."""
+    confounder's SAC and oracle, also without the iid cells (then with no effect)."""
     rng = np.random.default_rng(0)
     sac_m, oracle_m, sac_i, oracle_i = (rng.normal(mu, 1.0, 8) for mu in (0.0, 3.0, 0.0, 0.5))
     d, lo, hi, mde = report_py.did(sac_m, oracle_m, sac_i, oracle_i)
@@ -381,6 +400,9 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8 |" in row
     h4 = next(line for line in md.splitlines() if line.startswith("| episodic_sac_h4 |"))
     assert h4.count("1.00 [") >= 2  # above SAC and the oracle on every seed
+    without_iid = "\n".join(report_py.map_markdown({k: c for k, c in cells.items() if not k[0].startswith("iid_")}))
+    assert "difference-in-differences" not in without_iid  # no control, no effect; the history row stays
+    assert next(line for line in without_iid.splitlines() if line.startswith("| episodic_sac_h4 |")) == h4
 
     assert report_py.split_label("episodic_sac_h4") == ("episodic", "sac_h4")
     assert report_py.split_label("rho0.8_g0.9_dosac_buffer") == ("rho0.8_g0.9", "dosac_buffer")
