@@ -144,7 +144,7 @@ def paired_difference(x, y, reps=REPS, seed=0):
     return float(d.mean()), float(lo), float(hi)
 
 
-def parity_markdown(table_cells, a="fp32", b="bf16"):
+def parity_markdown(table_cells, a="fp32", b="bf16", reps=REPS):
     """For every method X_a with an X_b beside it on the same env: both means and the paired difference b - a over
     the seeds the two share, with its bootstrap interval, clean evaluation and the last periodic curve point."""
     rows = []
@@ -157,7 +157,7 @@ def parity_markdown(table_cells, a="fp32", b="bf16"):
             continue
         pick = lambda cell: [s for seed, s in zip(cell["seeds"], cell["clean"]["scores"]) if seed in shared]  # noqa: E731
         x, y = pick(c), pick(other)
-        d, lo, hi = paired_difference(x, y)
+        d, lo, hi = paired_difference(x, y, reps)
         (mx, sx), (my, sy) = mean_se(x), mean_se(y)
         verdict = "no difference resolved" if lo <= 0 <= hi else ("higher" if lo > 0 else "lower") + f" with {b}"
         if len(shared) < 5:  # a percentile bootstrap of 2-4 values spans little more than their range
@@ -172,8 +172,8 @@ def parity_markdown(table_cells, a="fp32", b="bf16"):
             f"| method | env | seeds | {a} | {b} | {b} - {a} [95% CI] | |", "|---|---|---|---|---|---|---|", *rows, ""]
 
 
-def cells(runs):
-    """(method, env) -> the numbers of every table cell."""
+def cells(runs, reps=REPS):
+    """(method, env) -> the numbers of every table cell; intervals from reps bootstrap resamples."""
     groups = defaultdict(list)
     for r in runs:
         groups[(r["method"], r["env"])].append(r)
@@ -186,13 +186,13 @@ def cells(runs):
         for name in ("clean", "confounded"):
             scores = [r["summary"]["eval"][name]["mean"] for r in group]
             mean, se = mean_se(scores)
-            value, lo, hi = iqm_ci(scores)
+            value, lo, hi = iqm_ci(scores, reps)
             cell[name] = {"scores": scores, "mean": mean, "se": se, "iqm": value, "iqm_ci": [lo, hi]}
         for sweep, (field, _) in SWEEPS.items():
             if any(r["summary"]["eval"].get(sweep) for r in group):
                 cell[sweep] = sweep_cell(group, sweep, field)
         if all("lq" in r["summary"] for r in group):
-            cell["lq"] = lq_cell([r["summary"] for r in group])
+            cell["lq"] = lq_cell([r["summary"] for r in group], reps)
         out[key] = cell
     return out
 
@@ -226,7 +226,7 @@ def sweep_markdown(table_cells):
     return lines
 
 
-def lq_cell(summaries):
+def lq_cell(summaries, reps=REPS):
     """A ConfoundedLQ-v0 cell: per seed k_hat, k_critic, k_obs, lambda (actor and critic), the returns and their
     closed forms; the mean (+- s.e.) and the IQM of each, with 95% bootstrap intervals for lambda (rliable); how
     many seeds ended with a gain that does not stabilise the system (|1 - k_hat| >= 1: learning diverged there);
@@ -240,7 +240,7 @@ def lq_cell(summaries):
             mean, se = mean_se(values)
             out[key] |= {"mean": mean, "se": se}
             if key.startswith("lambda"):
-                out[key] |= {"ci": list(mean_ci(values)[1:]), "iqm": list(iqm_ci(values))}
+                out[key] |= {"ci": list(mean_ci(values, reps)[1:]), "iqm": list(iqm_ci(values, reps))}
     for case in ("clean", "rho", "minus_rho"):  # medians: one diverged seed's return is astronomically negative
         out[case] = {k: float(np.nanmedian([x["eval"][case][k] for x in lq])) for k in ("mean", "closed_form")}
     steps = sorted({p["step"] for s in summaries for p in s["eval"].get("periodic", []) if "lambda" in p})
@@ -296,7 +296,7 @@ def lq_markdown(table_cells):
     return lines + [""]
 
 
-def improvement_markdown(table_cells, baseline="sac"):
+def improvement_markdown(table_cells, baseline="sac", reps=REPS):
     """rliable's probability of improvement P(method > baseline) on each env, clean and confounded evaluation."""
     lines = []
     for name in ("clean", "confounded"):
@@ -305,7 +305,7 @@ def improvement_markdown(table_cells, baseline="sac"):
             base = table_cells.get((baseline, e))
             if m == baseline or base is None or len(c["seeds"]) < 2 or len(base["seeds"]) < 2:
                 continue
-            p, lo, hi = improvement(c[name]["scores"], base[name]["scores"])
+            p, lo, hi = improvement(c[name]["scores"], base[name]["scores"], reps)
             rows.append(f"| {m} | {e} | {p:.2f} [{lo:.2f}, {hi:.2f}] |")
         if rows:
             lines += [f"## Probability of improvement over {baseline}, evaluation {name}", "",
@@ -336,7 +336,7 @@ def did(sac_mem, oracle_mem, sac_iid, oracle_iid, reps=REPS, seed=0):
     return float(stat(*arrays)[0]), float(lo), float(hi), (1.96 + 0.84) * se
 
 
-def map_markdown(table_cells):
+def map_markdown(table_cells, reps=REPS):
     """The mujoco-map's tables, per env and memory confounder c: each c_method against c_sac and c_oracle
     (probability of improvement, clean and confounded), and, where the iid cells are there as the control, the
     difference-in-differences of ``did``."""
@@ -353,7 +353,7 @@ def map_markdown(table_cells):
             for (m, e2), cell in table_cells.items():
                 if e2 != e or not m.startswith(f"{c}_") or m in (f"{c}_sac", f"{c}_oracle") or len(cell["seeds"]) < 2:
                     continue
-                ps = [improvement(cell[n]["scores"], ref[n]["scores"]) for n in ("clean", "confounded")
+                ps = [improvement(cell[n]["scores"], ref[n]["scores"], reps) for n in ("clean", "confounded")
                       for ref in (sac, oracle)]
                 rows.append(f"| {m} | {len(cell['seeds'])} | {cell['clean']['mean']:.2f} ± {cell['clean']['se']:.2f} "
                             f"| {cell['confounded']['mean']:.2f} ± {cell['confounded']['se']:.2f} | "
@@ -362,7 +362,7 @@ def map_markdown(table_cells):
                 continue
             for n in ("clean", "confounded"):
                 d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], get("iid_sac")[n]["scores"],
-                                     get("iid_oracle")[n]["scores"])
+                                     get("iid_oracle")[n]["scores"], reps)
                 gap = oracle[n]["mean"] - sac[n]["mean"]
                 gap_iid = get("iid_oracle")[n]["mean"] - get("iid_sac")[n]["mean"]
                 verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
@@ -401,7 +401,7 @@ def table(table_cells, methods, envs, render):
     return lines
 
 
-def markdown(table_cells, folder, commands=(), baselines=("sac",)):
+def markdown(table_cells, folder, commands=(), baselines=("sac",), reps=REPS):
     methods = sorted({m for m, _ in table_cells})
     envs = sorted({e for _, e in table_cells})
     star = lambda c: " *" if len(c["seeds"]) < 2 else ""  # noqa: E731
@@ -419,10 +419,10 @@ def markdown(table_cells, folder, commands=(), baselines=("sac",)):
                        lambda c: f"{c[name]['iqm']:.1f} [{c[name]['iqm_ci'][0]:.1f}, {c[name]['iqm_ci'][1]:.1f}]")
         lines.append("")
     for baseline in baselines:
-        lines += improvement_markdown(table_cells, baseline)
-    lines += map_markdown(table_cells)
+        lines += improvement_markdown(table_cells, baseline, reps)
+    lines += map_markdown(table_cells, reps)
     lines += sweep_markdown(table_cells)
-    lines += parity_markdown(table_cells)
+    lines += parity_markdown(table_cells, reps=reps)
     lines += lq_markdown(table_cells)
     lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",
               "|---|---|---|---|---|"]
@@ -692,7 +692,11 @@ def main(argv=None):
                    "top of the report (repeatable)")
     p.add_argument("--baseline", action="append", default=[], help="a method that the others' probability of "
                    "improvement is computed against (repeatable; default sac)")
+    p.add_argument("--reps", type=int, default=REPS, help=f"bootstrap resamples of every interval (default {REPS})")
     args = p.parse_args(argv)
+    if args.reps < 1:
+        print(f"error: --reps must be a positive number of bootstrap resamples, got {args.reps}", file=sys.stderr)
+        return 2
     if args.replot:
         saved = {}
         for folder in reversed(args.replot):  # a cell in several reports is taken from the first named
@@ -709,8 +713,9 @@ def main(argv=None):
         return 2
     out = Path(args.out or Path(args.runs[0]) / "report")
     out.mkdir(parents=True, exist_ok=True)
-    table_cells = cells(runs)
-    (out / "report.md").write_text(markdown(table_cells, " ".join(args.runs), args.command, args.baseline or ["sac"]))
+    table_cells = cells(runs, args.reps)
+    (out / "report.md").write_text(markdown(table_cells, " ".join(args.runs), args.command, args.baseline or ["sac"],
+                                            args.reps))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
     written = [] if args.no_plots else plots(runs, out) + cell_plots(table_cells, out) + map_plot(table_cells, out)
     if args.keep_runs:

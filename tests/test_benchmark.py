@@ -27,8 +27,10 @@ def sweep(*flags, cwd, env=None):
 
 
 def run_report(*flags, cwd):
-    """benchmark/report.py with these arguments, run in cwd; asserts it succeeded."""
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *flags], cwd=cwd,
+    """benchmark/report.py with these arguments, run in cwd, its intervals from 200 bootstrap resamples (the
+    default 2000 is most of a report's time; test_report_passes_reps_to_every_interval checks what --reps does);
+    asserts it succeeded."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *flags, "--reps", "200"], cwd=cwd,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     return proc
@@ -122,6 +124,22 @@ def test_kept_runs_rebuild_the_report_and_resume_the_sweep(tiny_sweep, tmp_path)
     shutil.copytree(kept, fresh / "runs")
     proc = sweep(*SWEEP, "--name", "tiny", *TINY_RUN, cwd=fresh)
     assert proc.returncode == 0 and "4 runs, 4 already done, 0 to run" in proc.stdout
+
+
+def test_report_passes_reps_to_every_interval(tiny_sweep, tmp_path, monkeypatch, capsys):
+    """Test that --reps reaches each bootstrap (the IQMs' and the probabilities of improvement), and that a
+    non-positive one is refused with one line."""
+    seen = []
+    for name in ("_interval", "improvement"):
+        real = getattr(report_py, name)
+        monkeypatch.setattr(report_py, name, lambda *a, real=real, name=name, **k: seen.append(
+            (name, k.get("reps", a[2] if len(a) > 2 else None))) or real(*a, **k))
+    monkeypatch.chdir(tiny_sweep[0])
+    assert report_py.main(["runs/tiny", "--out", str(tmp_path), "--no-plots", "--reps", "7"]) == 0
+    assert {name for name, _ in seen} == {"_interval", "improvement"} and {reps for _, reps in seen} == {7}
+    assert report_py.main(["runs/tiny", "--reps", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --reps must be a positive number of bootstrap resamples, got 0"]
 
 
 def test_cells_with_one_seed_are_marked(tiny_sweep, tmp_path):
@@ -395,12 +413,13 @@ def test_difference_in_differences_and_its_table(tmp_path):
     cells = {("iid_sac", "Reacher-v4"): cell(sac_i), ("iid_oracle", "Reacher-v4"): cell(oracle_i),
              ("episodic_sac", "Reacher-v4"): cell(sac_m), ("episodic_oracle", "Reacher-v4"): cell(oracle_m),
              ("episodic_sac_h4", "Reacher-v4"): cell(oracle_m + 1.0)}
-    md = "\n".join(report_py.map_markdown(cells))
+    md = "\n".join(report_py.map_markdown(cells, reps=200))
     row = next(line for line in md.splitlines() if line.startswith("| episodic | clean |"))
     assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8 |" in row
     h4 = next(line for line in md.splitlines() if line.startswith("| episodic_sac_h4 |"))
     assert h4.count("1.00 [") >= 2  # above SAC and the oracle on every seed
-    without_iid = "\n".join(report_py.map_markdown({k: c for k, c in cells.items() if not k[0].startswith("iid_")}))
+    without_iid = "\n".join(report_py.map_markdown({k: c for k, c in cells.items() if not k[0].startswith("iid_")},
+                                                    reps=200))
     assert "difference-in-differences" not in without_iid  # no control, no effect; the history row stays
     assert next(line for line in without_iid.splitlines() if line.startswith("| episodic_sac_h4 |")) == h4
 
