@@ -461,7 +461,8 @@ def _versions() -> dict:
     import torch  # the scripts import it anyway; kept local so the module works without it for env-only use
 
     out = {"python": platform.python_version(), "numpy": np.__version__, "gymnasium": gym.__version__,
-           "torch": torch.__version__, "bf16_matrix_units": bf16_matrix_units()}
+           "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+           "bf16_matrix_units": bf16_matrix_units()}
     try:
         import mujoco
 

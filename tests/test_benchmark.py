@@ -1,4 +1,6 @@
 """benchmark.sh and the results report: a tiny local sweep, resuming, failures, bad input, and a real SLURM cluster."""
+import contextlib
+import io
 import json
 import os
 import shutil
@@ -26,18 +28,30 @@ def sweep(*flags, cwd, env=None):
                           timeout=900)
 
 
-def run_report(*flags, cwd):
+def run_report(*flags, cwd, fresh=False):
     """benchmark/report.py with these arguments, run in cwd, its intervals from 200 bootstrap resamples (the
-    default 2000 is most of a report's time; test_report_passes_reps_to_every_interval checks what --reps does);
-    asserts it succeeded."""
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *flags, "--reps", "200"], cwd=cwd,
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    return proc
+    default 2000 is most of a report's time; test_report_passes_reps_to_every_interval checks what --reps does):
+    in this process through `report_py.main`, which the command line calls, or with fresh in a fresh interpreter as
+    a user runs it (a tiny report's time is mostly that interpreter's imports). Asserts it succeeded; returns what it
+    printed."""
+    argv = [*map(str, flags), "--reps", "200"]
+    if fresh:
+        proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), *argv], cwd=cwd,
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
+    printed, back = io.StringIO(), os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(printed):
+            assert report_py.main(argv) == 0
+    finally:
+        os.chdir(back)
+    return printed.getvalue()
 
 
-def report(folder, cwd):
-    run_report(folder, cwd=cwd)
+def report(folder, cwd, fresh=False):
+    run_report(folder, cwd=cwd, fresh=fresh)
     out = Path(cwd) / folder / "report"
     return json.loads((out / "report.json").read_text()), (out / "report.md").read_text(), out
 
@@ -46,10 +60,12 @@ def summaries(cwd, name):
     return {p.parent.name: json.loads(p.read_text()) for p in (Path(cwd) / "runs" / name).glob("*/summary.json")}
 
 
-def check_report_matches_runs(cwd, name):
-    cells, md, out = report(f"runs/{name}", cwd)
+def check_report_matches_runs(cwd, name, algos=("sac", "td3"), fresh=False):
+    """Test that the report of the sweep of these algorithms (seeds 1 and 2 each) gives each cell its runs' scores,
+    means, standard errors, intervals and sensitivity points, in report.json and in the tables."""
+    cells, md, out = report(f"runs/{name}", cwd, fresh)
     runs = summaries(cwd, name)
-    assert set(cells) == {"sac|Pendulum-v1", "td3|Pendulum-v1"}
+    assert set(cells) == {f"{algo}|Pendulum-v1" for algo in algos}
     for key, cell in cells.items():
         algo = key.split("|")[0]
         assert cell["seeds"] == [1, 2] and cell["steps"] == [500]
@@ -85,7 +101,7 @@ def test_local_sweep_then_report(tiny_sweep):
     cwd, proc = tiny_sweep
     assert "4 runs, 0 already done, 4 to run" in proc.stdout and proc.stdout.count(" ok ") == 4
     assert len(list((cwd / "runs" / "tiny" / "logs").glob("*.log"))) == 4
-    check_report_matches_runs(cwd, "tiny")
+    check_report_matches_runs(cwd, "tiny", fresh=True)
 
 
 def test_report_computes_improvement_over_each_baseline_asked(tiny_sweep, tmp_path):
@@ -113,9 +129,9 @@ def test_kept_runs_rebuild_the_report_and_resume_the_sweep(tiny_sweep, tmp_path)
     assert not list(kept.rglob("*.log")) and not list(kept.rglob("checkpoint*"))
     expected = json.loads((tmp_path / "a" / "report.json").read_text())
     for folders in ([str(kept)], ["runs/tiny", str(kept)]):
-        proc = run_report(*folders, "--out", str(tmp_path / "b"), cwd=cwd)
+        printed = run_report(*folders, "--out", str(tmp_path / "b"), cwd=cwd)
         assert json.loads((tmp_path / "b" / "report.json").read_text()) == expected
-        assert "4 runs, 2 cells" in proc.stdout
+        assert "4 runs, 2 cells" in printed
     for run in report_py.load_runs(kept):  # the learning curves' events came too
         original = cwd / "runs" / run["summary"]["args"]["run_name"]
         steps = report_py.training_curve(run["dir"])[0]
@@ -221,16 +237,18 @@ def slurm():
 
 
 def test_sweep_on_a_real_slurm_cluster(slurm, tmp_path):
-    """Test that --slurm submits one job array to a real one-node cluster, every run finishes, the report reads them."""
+    """Test that --slurm submits one job array to a real one-node cluster, every run finishes, the report reads them.
+    One algorithm's two seeds: the node's two cores run the array in one wave."""
     cwd = tmp_path / "work"
     cwd.mkdir()
-    proc = sweep(*SWEEP, "--name", "tiny", "--slurm", "--wait", *TINY_RUN, cwd=cwd, env=slurm)
+    flags = [*SWEEP[:1], "sac", *SWEEP[3:], "--name", "tiny", "--slurm"]
+    proc = sweep(*flags, "--wait", *TINY_RUN, cwd=cwd, env=slurm)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "submitted job array" in proc.stdout
+    assert "submitted job array" in proc.stdout and "2 runs, 0 already done, 2 to run" in proc.stdout
     assert (cwd / "runs" / "tiny" / "sweep.sbatch").is_file()
-    assert len(summaries(cwd, "tiny")) == 4
-    check_report_matches_runs(cwd, "tiny")
-    again = sweep(*SWEEP, "--name", "tiny", "--slurm", *TINY_RUN, cwd=cwd, env=slurm)
+    assert len(summaries(cwd, "tiny")) == 2
+    check_report_matches_runs(cwd, "tiny", algos=("sac",))
+    again = sweep(*flags, *TINY_RUN, cwd=cwd, env=slurm)
     assert again.returncode == 0 and "0 to run" in again.stdout
 
 
@@ -313,13 +331,19 @@ def test_speed_benchmark_measures_updates_per_second(tmp_path):
 
 def test_update_overheads_times_each_variant_in_its_own_process():
     """Test that benchmark/update_overheads.py runs every variant's update (the scripts' own in fp32 and bf16, and
-    the two prototypes) and prints a row per width and variant, each paired against bf16 autocast."""
+    the two prototypes; here in this process, where torch is imported already), and that the whole script runs each
+    variant in a process of its own and prints a row per width and variant, paired against bf16 autocast."""
+    from benchmark import update_overheads
+
+    for variant in update_overheads.VARIANTS:
+        assert update_overheads.one(16, variant, 3) > 0
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "update_overheads.py"), "--widths", "16",
-                          "--updates", "3", "--repeats", "1"], capture_output=True, text=True, check=True).stdout
+                          "--variants", "fp32", "bf16", "--updates", "3", "--repeats", "1"], capture_output=True,
+                         text=True, check=True).stdout
     rows = {line.split("|")[2].strip(): line.split("|") for line in out.splitlines() if line.startswith("| 16 ")}
-    assert set(rows) == {"fp32", "bf16", "bf16_twin", "bf16_master"}
+    assert set(rows) == {"fp32", "bf16"}
     assert all(float(r[3]) > 0 for r in rows.values())
-    assert rows["bf16"][5].strip() == "1.00x [1.00 - 1.00]"
+    assert rows["bf16"][5].strip() == "1.00x [1.00 - 1.00]" and rows["fp32"][5].strip().endswith("]")
 
 
 def test_bf16_parity_experiment_pairs_precisions_with_budgets_of_their_own(tmp_path):

@@ -171,7 +171,7 @@ def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, capsys)
 def test_killed_sweep_resumes_its_runs(tmp_path):
     """Test that a local sweep killed in the middle and rerun finishes every run, none started over from zero."""
     args = [*SWEEP[:5], "--seeds", "1", "--workers", "1", "--name", "k", "--", *TINY_FLAGS["td3_continuous_action.py"],
-            "--total-timesteps", "1500", "--checkpoint-frequency", "100"]
+            "--total-timesteps", "600", "--checkpoint-frequency", "100"]
     env = dict(os.environ, PYTHON=sys.executable, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([str(ROOT / "benchmark.sh"), *args], cwd=tmp_path, env=env, start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

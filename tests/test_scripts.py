@@ -149,18 +149,25 @@ def test_bad_input_one_line_no_traceback(script, flags, message, tmp_path):
 
 def test_shared_flags_reach_the_summary(workdir):
     """Test that the confounder mean, every --eval-confounder-* override, --torch-threads and --compile act: the
-    summary records the confounders built from them, and the compiled run times its compilation."""
+    summary records the confounders built from them and the torch threads the run used (one by default), and the
+    compiled run times its compilation. --torch-threads 2 gets a run of its own, 50 updates long: two threads beside
+    the other test worker make every op, and the compilation most of all, several times slower."""
     name = "flags_sac"
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Pendulum-v1",
                "--confounder", "iid", "--confounder-mean", "0.3", "--confounder-std", "0.2", "--eval-confounder", "ar1",
                "--eval-confounder-mean", "-0.2", "--eval-confounder-std", "0.4", "--eval-confounder-rho", "0.5",
-               "--eval-confounder-horizons", "1", "--torch-threads", "2", "--compile", "--run-name", name, cwd=workdir)
+               "--eval-confounder-horizons", "1", "--compile", "--run-name", name, cwd=workdir)
     summary = read_summary(workdir, name)
     train, ev = summary["eval"]["train_confounder"], summary["eval"]["confounder"]
     assert (train["kind"], train["mean"], train["std"]) == ("iid", 0.3, 0.2)
     assert (ev["kind"], ev["mean"], ev["std"], ev["rho"]) == ("ar1", -0.2, 0.4, 0.5)
     assert summary["eval"]["sweep_horizon"][0]["confounder_horizon"] == 1
-    assert summary["args"]["torch_threads"] == 2 and summary["compile_seconds"] > 0
+    assert summary["compile_seconds"] > 0 and summary["versions"]["torch_threads"] == 1
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Pendulum-v1",
+               "--total-timesteps", "300", "--eval-frequency", "0", "--eval-episodes", "1", "--eval-confounder-stds",
+               "--torch-threads", "2", "--run-name", "threads_sac", cwd=workdir)
+    summary = read_summary(workdir, "threads_sac")
+    assert summary["args"]["torch_threads"] == 2 and summary["versions"]["torch_threads"] == 2
 
 
 def test_eval_confounder_horizon_override(workdir):
