@@ -51,6 +51,21 @@ def test_dormant_ratio_counts_neurons_with_small_gradients():
     assert ace.dormant_ratio(net, 0.05) == pytest.approx(2 / 10)
 
 
+def test_dormant_ratio_of_signed_gradients_at_the_default_threshold():
+    """Test the score on signed gradients, where the bias decides a neuron, at the default threshold (5%), against a
+    layer mean far from one, and that it is nan before any gradient (no update yet)."""
+    net = Trunk()
+    first, second = net.trunk[0], net.trunk[2]
+    first.weight.grad = torch.tensor([[-1.0, -1.0, -1.0], [0.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [1e-3, 0.0, 0.0]])
+    first.bias.grad = torch.tensor([-1.0, -1.0, 0.0, 0.0])
+    # scores sqrt(w^2 + b^2): 2, 1 (its bias alone), 2, 0.001; 5% of their mean 1.25 is 0.0625: one dormant
+    second.weight.grad, second.bias.grad = torch.zeros(6, 4), torch.zeros(6)
+    second.weight.grad[:4, 0] = 4.0
+    second.weight.grad[4, 0] = 0.1  # scores 4 x 4, 0.1, 0: 5% of their mean 2.68 is 0.134: two dormant
+    assert ace.dormant_ratio(net) == pytest.approx(3 / 10)
+    assert np.isnan(ace.dormant_ratio(Trunk()))
+
+
 def test_soft_reset_moves_by_the_factor_and_clears_optimizer_state():
     """Test that theta becomes factor theta + (1 - factor) theta_0, theta_0 a fresh init, and Adam's state is gone."""
     torch.manual_seed(0)

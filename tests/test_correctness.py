@@ -197,18 +197,24 @@ def test_on_policy_time_limit_bootstraps_unless_told_not_to(script, toy_envs, wo
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg", "ace"])
 def test_replay_buffer_stores_wraps_samples_and_restores(algo):
     """Test the off-policy scripts' own ReplayBuffer: each env's row lands in order, the ring wraps and marks itself
-    full, sampling draws only filled rows and returns (obs, actions, next_obs, dones, rewards) row-aligned, and a
-    state_dict round trip restores rows, position and the sampling stream."""
+    full, sampling draws only filled rows, as the seed decides, and returns (obs, actions, next_obs, dones, rewards)
+    row-aligned in (batch, dim) shapes, the state_dict holds the filled rows only, and a round trip restores rows,
+    position and the sampling stream."""
     module = importlib.import_module(f"{algo}_continuous_action")
-    rb = module.ReplayBuffer(5, 2, 1, torch.device("cpu"), seed=0)
+    rb, twin, other = (module.ReplayBuffer(5, 2, 1, torch.device("cpu"), seed=s) for s in (0, 0, 1))
 
     def rows(t):  # row t: obs (t, -t), action t/10, next_obs (t + 1, -t - 1), reward 10 t, done t odd
         return (np.array([[t, -t]], np.float32), np.array([[t + 1, -t - 1]], np.float32), np.array([[t / 10]]),
                 np.array([10.0 * t]), np.array([t % 2 == 1]))
 
     for t in range(3):
-        rb.add(*rows(t))
+        for buffer in (rb, twin, other):
+            buffer.add(*rows(t))
     assert (rb.pos, rb.full) == (3, False)
+    assert all(len(v) == 3 for v in rb.state_dict()["arrays"].values())  # the filled rows only
+    batch, same, another = rb.sample(7), twin.sample(7), other.sample(7)
+    assert [tuple(x.shape) for x in batch] == [(7, 2), (7, 1), (7, 2), (7, 1), (7, 1)]
+    assert torch.equal(batch[0], same[0]) and not torch.equal(batch[0], another[0])  # the seed decides the draws
     obs, act, next_obs, dones, rew = rb.sample(200)
     t = obs[:, 0]
     assert set(t.tolist()) == {0.0, 1.0, 2.0}  # only the filled rows

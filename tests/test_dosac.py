@@ -160,6 +160,21 @@ def test_replay_buffer_past_across_autoresets():
     np.testing.assert_allclose(past[:, 1] * scale, past[:, 0] + 0.5, rtol=1e-6)
 
 
+def test_sample_obs_draws_filled_rows_from_the_stream_given():
+    """Test that the states behind z ~ p(s~) (recon_shuffled) come from filled rows only, the generator passed
+    deciding them and leaving the buffer's own stream where it was, as resuming needs."""
+    rb = dosac.ReplayBuffer(10, 1, 1, torch.device("cpu"), seed=0)
+    for t in (1, 2, 3):
+        rb.add(np.array([[t]], np.float32), np.array([[t + 1]], np.float32), np.zeros((1, 1)), np.zeros(1),
+               np.zeros(1), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1))
+    s = rb.sample_obs(200)
+    assert s.shape == (200, 1) and set(s[:, 0].tolist()) == {1.0, 2.0, 3.0}
+    state = rb.rng.bit_generator.state
+    drawn = rb.sample_obs(5, np.random.default_rng(7))
+    np.testing.assert_array_equal(drawn.numpy(), rb.obs[np.random.default_rng(7).integers(0, 3, size=5)])
+    assert rb.rng.bit_generator.state == state
+
+
 SMOKE = [
     ("Hopper-v4", "recon_self", 4, "executed"),
     ("Hopper-v4", "recon_shuffled", 0, "nominal"),
