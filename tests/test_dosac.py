@@ -175,6 +175,20 @@ def test_sample_obs_draws_filled_rows_from_the_stream_given():
     assert rb.rng.bit_generator.state == state
 
 
+def test_sample_past_draws_uniformly_from_rows_with_a_past():
+    """Test that the real past z (z source buffer) is drawn uniformly over the rows that have one, each draw of the
+    rejection sampler independent (half the rows are episode starts here)."""
+    rb = dosac.ReplayBuffer(10, 1, 1, torch.device("cpu"), seed=0)
+    for t in range(10):
+        rb.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros(1),
+               np.array([[t]], np.float32), np.array([[-t]], np.float32), np.array([t % 2]))
+    z = rb.sample_past(4000).numpy()
+    assert z.shape == (4000, 2) and np.array_equal(z[:, 1], -z[:, 0])
+    rows, counts = np.unique(z[:, 0], return_counts=True)
+    assert rows.tolist() == [1, 3, 5, 7, 9]
+    np.testing.assert_allclose(counts / 4000, 0.2, atol=0.03)
+
+
 SMOKE = [
     ("Hopper-v4", "recon_self", 4, "executed"),
     ("Hopper-v4", "recon_shuffled", 0, "nominal"),
