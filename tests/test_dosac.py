@@ -177,7 +177,8 @@ def test_sample_obs_draws_filled_rows_from_the_stream_given():
 
 def test_sample_past_draws_uniformly_from_rows_with_a_past():
     """Test that the real past z (z source buffer) is drawn uniformly over the rows that have one, each draw of the
-    rejection sampler independent (half the rows are episode starts here)."""
+    rejection sampler independent (half the rows are episode starts here), and that sample_z's buffer source gives
+    these rows, n per state, and never the reconstructor's draws."""
     rb = dosac.ReplayBuffer(10, 1, 1, torch.device("cpu"), seed=0)
     for t in range(10):
         rb.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros(1),
@@ -187,6 +188,11 @@ def test_sample_past_draws_uniformly_from_rows_with_a_past():
     rows, counts = np.unique(z[:, 0], return_counts=True)
     assert rows.tolist() == [1, 3, 5, 7, 9]
     np.testing.assert_allclose(counts / 4000, 0.2, atol=0.03)
+    spaces = SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (1,)),
+                             single_action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
+    z = dosac.sample_z("buffer", dosac.Reconstructor(spaces, hidden_dim=8), rb, torch.zeros(6, 1), 3)
+    assert z.shape == (3, 6, 2) and set(z[..., 0].flatten().tolist()) <= {1, 3, 5, 7, 9}
+    assert torch.equal(z[..., 1], -z[..., 0])
 
 
 SMOKE = [
