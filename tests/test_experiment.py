@@ -2,6 +2,7 @@
 import dataclasses
 import fcntl
 import importlib
+import math
 import os
 import pty
 import struct
@@ -36,7 +37,8 @@ def test_every_script_takes_the_shared_flags_with_the_same_defaults(name, tmp_pa
 
 def test_progress_time_left_follows_the_recent_speed():
     """Test that the time left comes from a smoothed rate of the recent steps: after 100 fast steps (100/s) and 100
-    slow ones (10/s), 800 steps are about 80 s away, not the 44 s the average since the start would say."""
+    slow ones (10/s), 800 steps are about 80 s away, not the 44 s the average since the start would say, and one fast
+    step more does not make it 8 s; that the bar shows the steps, the rate and the last return; nan without a rate."""
     progress = experiment.Progress(1000, enabled=True, interval=0)
     clock = [0.0]
     progress.bar._time = lambda: clock[0]
@@ -46,7 +48,14 @@ def test_progress_time_left_follows_the_recent_speed():
         clock[0] += dt
         progress.update(step, last_return=-1.0)
     assert 70 < progress.seconds_left() < 90, progress.seconds_left()
+    clock[0] += 0.01
+    progress.update(201, last_return=-2.5)  # one fast step moves the smoothed rate a little, not to 100/s
+    assert 60 < progress.seconds_left() < 90, progress.seconds_left()
+    shown = str(progress.bar)  # what the terminal shows now
+    assert "201/1000" in shown and "step/s" in shown and "return -2.5" in shown, shown
     progress.close()
+    assert math.isnan(experiment.Progress(10, enabled=True, interval=0).seconds_left())  # no rate yet
+    assert math.isnan(experiment.Progress(10, enabled=False).seconds_left())
 
 
 def run_on_a_terminal(*flags):
