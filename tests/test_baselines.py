@@ -1,5 +1,6 @@
 """Unit-level checks of what the baselines do differently from CleanRL: time-limit truncations bootstrap, and
-PPO / RPO evaluate with frozen normalisation statistics on raw returns, saved and restored with the weights."""
+PPO / RPO evaluate with frozen normalisation statistics on raw returns, saved and restored with the weights; and of
+what they keep from it: PPO / RPO's agent and its initialisation, their running statistics."""
 import importlib
 from pathlib import Path
 
@@ -129,3 +130,61 @@ def test_saved_model_restores_normalisation_statistics(script, workdir):
     assert agent.obs_rms.count.item() > 500  # every training step updated it: 512 steps and the first reset
     np.testing.assert_allclose(agent.obs_rms.mean.numpy(), summary["obs_rms"]["mean"])
     assert not torch.equal(agent.obs_rms.mean, fresh)
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
+def test_running_statistics_are_those_of_every_row_seen(script):
+    """Test the running mean and variance (Chan et al.'s parallel update, gymnasium's NormalizeObservation's): after
+    batches of different sizes, per-dimension means and population variances of all rows with the prior of count
+    1e-4 at mean 0 and variance 1, in float64, and a scalar statistic (the returns') from a 1-D batch."""
+    module = importlib.import_module(script)
+    rms, rets = module.RunningMeanStd((3,)), module.RunningMeanStd(())
+    rng = np.random.default_rng(0)
+    batches = [rng.normal([5.0, -2.0, 0.0], [1.0, 3.0, 0.1], size=(n, 3)).astype(np.float32) for n in (7, 50, 1)]
+    for b in batches:
+        rms.update(b)
+        rets.update(b[:, 0])
+    x, eps = np.concatenate(batches).astype(np.float64), 1e-4
+    n = len(x)
+    mean = x.sum(0) / (n + eps)
+    var = (eps + n * x.var(0) + x.mean(0) ** 2 * eps * n / (n + eps)) / (n + eps)
+    assert all(t.dtype == torch.float64 for t in (rms.mean, rms.var, rms.count))
+    assert rms.count.item() == pytest.approx(n + eps, rel=1e-12) and rets.count.item() == pytest.approx(n + eps)
+    np.testing.assert_allclose(rms.mean.numpy(), mean, rtol=1e-10)
+    np.testing.assert_allclose(rms.var.numpy(), var, rtol=1e-10)
+    assert rets.mean.shape == () and rets.mean.item() == pytest.approx(mean[0], rel=1e-10)
+    assert rets.var.item() == pytest.approx(var[0], rel=1e-10)
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
+def test_agent_is_cleanrls_with_its_initialisation(script):
+    """Test CleanRL's PPO agent: critic and actor mean obs-64-64-out with tanh, orthogonal weights of gain sqrt 2, 1
+    for the value head and 0.01 for the mean head, zero biases, a state-independent log std of zeros (1, |A|); the
+    value is the critic's, log-probability and entropy the diagonal Gaussian's, and RPO's update-time draw perturbs
+    the mean by U(-alpha, alpha) (Rahman and Xue 2022)."""
+    module, agent = ppo_agent(script, "Hopper-v4")  # 11-dimensional states, 3-dimensional actions
+    for net, gains, outs in ((agent.critic, [2 ** 0.5, 2 ** 0.5, 1.0], [64, 64, 1]),
+                             (agent.actor_mean, [2 ** 0.5, 2 ** 0.5, 0.01], [64, 64, 3])):
+        linear = [m for m in net if isinstance(m, torch.nn.Linear)]
+        assert [type(m) for m in net] == [torch.nn.Linear, torch.nn.Tanh] * 2 + [torch.nn.Linear]
+        assert [(m.in_features, m.out_features) for m in linear] == list(zip([11, 64, 64], outs))
+        for m, gain in zip(linear, gains):
+            w = m.weight.detach()
+            gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
+            torch.testing.assert_close(gram, gain ** 2 * torch.eye(min(w.shape)), atol=1e-5 * gain ** 2, rtol=0)
+            assert torch.all(m.bias == 0)
+    assert agent.actor_logstd.shape == (1, 3) and torch.all(agent.actor_logstd == 0)
+    agent.actor_logstd.data.fill_(-0.5)
+    x = torch.randn(5, 11, generator=torch.Generator().manual_seed(0))
+    action, logprob, entropy, value = agent.get_action_and_value(x)
+    dist = torch.distributions.Normal(agent.actor_mean(x), torch.full((5, 3), np.exp(-0.5)))
+    torch.testing.assert_close(value, agent.critic(x))
+    torch.testing.assert_close(logprob, dist.log_prob(action).sum(1))
+    torch.testing.assert_close(entropy, dist.entropy().sum(1))
+    torch.manual_seed(1)
+    _, logprob, _, _ = agent.get_action_and_value(x, action)
+    if script.startswith("rpo"):
+        torch.manual_seed(1)
+        z = torch.empty(5, 3).uniform_(-0.5, 0.5)
+        dist = torch.distributions.Normal(agent.actor_mean(x) + z, torch.full((5, 3), np.exp(-0.5)))
+    torch.testing.assert_close(logprob, dist.log_prob(action).sum(1))
