@@ -194,18 +194,22 @@ def test_on_policy_time_limit_bootstraps_unless_told_not_to(script, toy_envs, wo
     assert ratio == pytest.approx(2.0, rel=0.15), values
 
 
-@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg", "ace"])
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg", "ace", "dosac"])
 def test_replay_buffer_stores_wraps_samples_and_restores(algo):
     """Test the off-policy scripts' own ReplayBuffer: each env's row lands in order, the ring wraps and marks itself
     full, sampling draws only filled rows, as the seed decides, and returns (obs, actions, next_obs, dones, rewards)
-    row-aligned in (batch, dim) shapes, the state_dict holds the filled rows only, and a round trip restores rows,
-    position and the sampling stream."""
+    row-aligned in (batch, dim) float32 shapes (DoSAC's with each row's past (s_{t-1}, a_{t-1}, has_prev)), the
+    state_dict holds the filled rows only, and a round trip restores rows, position and the sampling stream."""
     module = importlib.import_module(f"{algo}_continuous_action")
     rb, twin, other = (module.ReplayBuffer(5, 2, 1, torch.device("cpu"), seed=s) for s in (0, 0, 1))
 
+    past = algo == "dosac"
+
     def rows(t):  # row t: obs (t, -t), action t/10, next_obs (t + 1, -t - 1), reward 10 t, done t odd
-        return (np.array([[t, -t]], np.float32), np.array([[t + 1, -t - 1]], np.float32), np.array([[t / 10]]),
-                np.array([10.0 * t]), np.array([t % 2 == 1]))
+        row = (np.array([[t, -t]], np.float32), np.array([[t + 1, -t - 1]], np.float32), np.array([[t / 10]]),
+               np.array([10.0 * t]), np.array([t % 2 == 1]))
+        # DoSAC's past: obs (t - 1, 1 - t), action (t - 1) / 10, has_prev t > 0
+        return row + ((np.array([[t - 1, 1 - t]]), np.array([[(t - 1) / 10]]), np.array([t > 0])) if past else ())
 
     for t in range(3):
         for buffer in (rb, twin, other):
@@ -213,9 +217,10 @@ def test_replay_buffer_stores_wraps_samples_and_restores(algo):
     assert (rb.pos, rb.full) == (3, False)
     assert all(len(v) == 3 for v in rb.state_dict()["arrays"].values())  # the filled rows only
     batch, same, another = rb.sample(7), twin.sample(7), other.sample(7)
-    assert [tuple(x.shape) for x in batch] == [(7, 2), (7, 1), (7, 2), (7, 1), (7, 1)]
+    assert [tuple(x.shape) for x in batch] == [(7, 2), (7, 1), (7, 2), (7, 1), (7, 1)] + [(7, 2), (7, 1), (7, 1)] * past
+    assert all(x.dtype == torch.float32 for x in batch)
     assert torch.equal(batch[0], same[0]) and not torch.equal(batch[0], another[0])  # the seed decides the draws
-    obs, act, next_obs, dones, rew = rb.sample(200)
+    obs, act, next_obs, dones, rew, *before = rb.sample(200)
     t = obs[:, 0]
     assert set(t.tolist()) == {0.0, 1.0, 2.0}  # only the filled rows
     torch.testing.assert_close(obs[:, 1], -t)
@@ -223,6 +228,10 @@ def test_replay_buffer_stores_wraps_samples_and_restores(algo):
     torch.testing.assert_close(next_obs[:, 0], t + 1)
     torch.testing.assert_close(rew[:, 0], 10 * t)
     torch.testing.assert_close(dones[:, 0], (t % 2 == 1).float())
+    if past:
+        torch.testing.assert_close(before[0], torch.stack([t - 1, 1 - t], 1))
+        torch.testing.assert_close(before[1][:, 0], (t - 1) / 10)
+        torch.testing.assert_close(before[2][:, 0], (t > 0).float())
     rb.add(*(np.concatenate(x) for x in zip(*[rows(t) for t in (3, 4, 5)])))  # three envs in one step: wraps
     assert (rb.pos, rb.full) == (1, True) and rb.obs[0, 0] == 5.0
     assert set(rb.sample(300)[0][:, 0].tolist()) == {1.0, 2.0, 3.0, 4.0, 5.0}
