@@ -240,3 +240,38 @@ def test_replay_buffer_stores_wraps_samples_and_restores(algo):
     assert (copy.pos, copy.full) == (rb.pos, rb.full)
     for a, b in zip(copy.sample(50), rb.sample(50)):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "ace"])
+def test_actor_squashes_onto_an_asymmetric_box(algo):
+    """Test that the actor's tanh output spans the action box [low, high] (low -1, 0; high 3, 2): the midpoint at a
+    zero pre-activation, the bounds at saturation; ACE's log std spans [LOG_STD_MIN, LOG_STD_MAX] the same way and
+    its sampled action lies about its mean at the smallest std."""
+    module = importlib.import_module(f"{algo}_continuous_action")
+    low, high = np.array([-1.0, 0.0], np.float32), np.array([3.0, 2.0], np.float32)
+    env = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (3,)),
+                          single_action_space=gym.spaces.Box(low, high))
+    actor = module.Actor(env)
+    head = actor.fc_mean if algo == "ace" else actor.fc_mu
+    x = torch.randn(4, 3)
+    outputs = {}
+    for pre in (0.0, 50.0, -50.0):
+        with torch.no_grad():
+            head.weight.zero_()
+            head.bias.copy_(torch.tensor([pre, -pre]))
+            if algo == "ace":
+                actor.fc_logstd.weight.zero_()
+                actor.fc_logstd.bias.fill_(pre)
+                action, _, mean = actor.get_action(x, torch.ones(2))
+                _, log_std = actor(x)
+                outputs[pre] = mean, log_std
+            else:
+                outputs[pre] = actor(x), None
+    torch.testing.assert_close(outputs[0.0][0], torch.tensor([[1.0, 1.0]]).expand(4, 2))
+    torch.testing.assert_close(outputs[50.0][0], torch.tensor([[3.0, 0.0]]).expand(4, 2))
+    torch.testing.assert_close(outputs[-50.0][0], torch.tensor([[-1.0, 2.0]]).expand(4, 2))
+    if algo == "ace":
+        lo, hi = module.LOG_STD_MIN, module.LOG_STD_MAX
+        for pre, expected in ((0.0, (lo + hi) / 2), (50.0, hi), (-50.0, lo)):
+            torch.testing.assert_close(outputs[pre][1], torch.full((4, 2), float(expected)))
+        assert (action - mean).abs().max() < 0.1 and torch.all(action >= torch.from_numpy(low))  # std e^-5

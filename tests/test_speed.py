@@ -233,6 +233,7 @@ def ref_mu(actor, x):
 
 
 BOUND = 0.5  # the bounds given to TD3's target clamp: tighter than the box, so that the clamp acts
+NOISE_CLIP = 0.3  # TD3's smoothing-noise clip: tighter than BOUND, so that both clips act on either side
 
 
 def plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, noise, gamma=0.99, tau=0.005):
@@ -240,8 +241,8 @@ def plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, n
     obs, act, next_obs, dones, rewards = data
     with torch.no_grad():
         next_a = ref_mu(actor_t, next_obs)
-        if noise is not None:  # target-policy smoothing: clip(N, -0.5, 0.5) in the actor's units, then the bounds
-            next_a = torch.maximum(torch.minimum(next_a + noise.clamp(-0.5, 0.5) * actor_t.action_scale,
+        if noise is not None:  # target-policy smoothing: clip(N, -c, c) in the actor's units, then the bounds
+            next_a = torch.maximum(torch.minimum(next_a + noise.clamp(-NOISE_CLIP, NOISE_CLIP) * actor_t.action_scale,
                                                  torch.tensor(BOUND)), torch.tensor(-BOUND))
         q_next = torch.stack([ref_q(t, next_obs, next_a) for t in qf_ts]).min(0).values
         y = rewards.flatten() + (1 - dones.flatten()) * gamma * q_next.view(-1)
@@ -277,7 +278,7 @@ def test_deterministic_update_functions_match_plain_update(algo):
                 plain_deterministic_update(actor, actor_t, qfs, qf_ts, q_opt, a_opt, data, noise)
                 continue
             if twin:
-                module.update_critics(actor_t, *qfs, *qf_ts, q_opt, 0.99, data, noise, 0.5, torch.tensor(-BOUND),
+                module.update_critics(actor_t, *qfs, *qf_ts, q_opt, 0.99, data, noise, NOISE_CLIP, torch.tensor(-BOUND),
                                       torch.tensor(BOUND))
             else:
                 module.update_critic(actor_t, *qfs, *qf_ts, q_opt, 0.99, data)
