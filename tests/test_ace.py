@@ -1,4 +1,7 @@
 """ACE's parts: causal weights on data with a known answer, gradient dormancy, the soft reset, and smoke runs."""
+from types import SimpleNamespace
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -123,3 +126,20 @@ def test_directlingam_without_the_extra_says_what_to_install(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "pip install -e '.[ace]'" in errors[0]
+
+
+def test_critic_output_layer_stays_fp32_in_both_precisions():
+    """Test that ACE's critic computes its output layer in fp32: without autocast all of it is fp32, and under bf16
+    autocast the trunk is bf16 and the output layer is not."""
+    env = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (3,)),
+                          single_action_space=gym.spaces.Box(-1, 1, (2,)))
+    q = ace.SoftQNetwork(env, hidden_dim=32)
+    x, a = torch.randn(8, 3), torch.rand(8, 2)
+    with torch.no_grad():
+        out = q(x, a)
+        torch.testing.assert_close(out, q.fc_out(q.trunk(torch.cat([x, a], 1))), rtol=1e-6, atol=1e-6)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = q(x, a)
+            h = q.trunk(torch.cat([x, a], 1))
+        assert h.dtype == torch.bfloat16 and out.dtype == torch.float32
+        torch.testing.assert_close(out, q.fc_out(h.float()), rtol=1e-6, atol=1e-6)
