@@ -254,7 +254,7 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         row = np.concatenate([self.last_obs, np.asarray(action, dtype=self.past.dtype).ravel(), [1.0]])
-        self.past = np.concatenate([row[None], self.past[:-1]])
+        self.past = np.concatenate([row[None], self.past[:-1]]).astype(self.past.dtype)  # the mask's 1.0: float64
         obs, reward, terminated, truncated, info = self.env.step(action)
         return self._observation(obs), reward, terminated, truncated, info
 

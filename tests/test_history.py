@@ -75,6 +75,56 @@ def test_cleared_at_episode_starts_under_same_step_autoreset():
     assert np.allclose(past[0][1], 0.7) and past[0][2] == 1 and past[1][2] == 0
 
 
+class Options(gym.Env):
+    """Records the options of each reset; float32 observations."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.options = options
+        return np.full(2, 0.25, np.float32), {}
+
+    def step(self, action):
+        return np.full(2, 0.5, np.float32), 0.0, False, False, {}
+
+
+def test_history_defaults_spec_dtypes_and_reset_options():
+    """Test that History keeps one transition by default, records its length in the spec (gym.make(spec) rebuilds
+    it), keeps a float32 env's observations, space and state float32 (float64 actions too), and passes reset's
+    options on."""
+    env = History(gym.make("Pendulum-v1"))
+    assert env.length == 1 and env.observation_space.shape == (3 + 1 * (3 + 1 + 1),)
+    env = History(gym.make("Pendulum-v1"), length=3)
+    assert env.spec.additional_wrappers[-1].kwargs == {"length": 3}
+    assert gym.make(env.spec).observation_space.shape == env.observation_space.shape == (18,)
+    wrapped = History(Options())
+    obs, _ = wrapped.reset(seed=0, options={"x": 1})
+    assert wrapped.env.options == {"x": 1}
+    obs2 = wrapped.step(np.array([0.3]))[0]
+    assert obs.dtype == obs2.dtype == wrapped.observation_space.dtype == wrapped.past.dtype == np.float32
+    assert wrapped.last_obs.dtype == np.float32 and obs2 in wrapped.observation_space
+
+
+def test_evaluation_sees_the_history_from_each_episodes_seed():
+    """Test that evaluate gives the policy the history-wrapped observation when asked, and starts episode i from
+    seed + EVAL_SEED_OFFSET + i."""
+    firsts = []
+
+    def policy(obs):
+        assert obs.shape == (1, 3 + 5)
+        if not obs[0, 3:].any():  # an episode's first step: no past yet
+            firsts.append(obs[0, :3].copy())
+        return np.zeros((1, 1), np.float32)
+
+    experiment.evaluate(policy, "Pendulum-v1", Confounder("none"), episodes=2, seed=7, history=1)
+    for i, first in enumerate(firsts):
+        expected = gym.make("Pendulum-v1").reset(seed=7 + experiment.EVAL_SEED_OFFSET + i)[0]
+        np.testing.assert_allclose(first, expected)
+    assert len(firsts) == 2
+
+
 def test_history_needs_a_flat_box_observation():
     """Test that an observation that is not a 1-D Box is refused with a clear message."""
     with pytest.raises(ValueError, match="1-D Box observation"):
