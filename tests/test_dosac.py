@@ -160,6 +160,21 @@ def test_replay_buffer_past_across_autoresets():
     np.testing.assert_allclose(past[:, 1] * scale, past[:, 0] + 0.5, rtol=1e-6)
 
 
+def test_reconstructor_log_std_spans_its_range():
+    """Test that p_phi's log std is squashed onto [LOG_STD_MIN, LOG_STD_MAX]: the midpoint at a zero pre-activation,
+    the bounds at saturation."""
+    spaces = SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (3,)),
+                             single_action_space=gym.spaces.Box(-1.0, 1.0, (2,)))
+    recon = dosac.Reconstructor(spaces, hidden_dim=8)
+    lo, hi = dosac.LOG_STD_MIN, dosac.LOG_STD_MAX
+    for pre, expected in ((0.0, (lo + hi) / 2), (50.0, hi), (-50.0, lo)):
+        with torch.no_grad():
+            recon.fc_logstd.weight.zero_()
+            recon.fc_logstd.bias.fill_(pre)
+            _, log_std = recon(torch.randn(4, 3))
+        torch.testing.assert_close(log_std, torch.full((4, 5), float(expected)))
+
+
 def test_sample_obs_draws_filled_rows_from_the_stream_given():
     """Test that the states behind z ~ p(s~) (recon_shuffled) come from filled rows only, the generator passed
     deciding them and leaving the buffer's own stream where it was, as resuming needs."""

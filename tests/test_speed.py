@@ -117,7 +117,8 @@ def plain_update(actor, qf1, qf2, qf1_t, qf2_t, q_opt, a_opt, log_alpha, al_opt,
 def test_scripts_update_functions_match_plain_update(module):
     """Test that the scripts' own update_critics, update_actor (critics frozen, fused Adam, alpha on this step's
     log pi) and update_targets (one fused lerp) leave the parameters and alpha of a plain CleanRL-style update after
-    three steps, and that the critics are trainable again and got no gradient from the actor step."""
+    three steps (alpha's by plain SGD steps, which see the loss's scale), that the critics are trainable again and got
+    no gradient from the actor step, and that with alpha fixed there is no alpha loss."""
     results = []
     for ours in (True, False):
         torch.manual_seed(0)
@@ -127,7 +128,7 @@ def test_scripts_update_functions_match_plain_update(module):
         q_opt = torch.optim.Adam(q_params, lr=1e-3, fused=ours)
         a_opt = torch.optim.Adam(list(actor.parameters()), lr=1e-3, fused=ours)
         log_alpha = torch.zeros(1, requires_grad=True)
-        al_opt = torch.optim.Adam([log_alpha], lr=1e-3)
+        al_opt = torch.optim.SGD([log_alpha], lr=1e-2)  # Adam's first steps are lr x sign(grad): blind to the loss
         alpha = log_alpha.exp().detach()
         for step in range(3):
             data = batch(step)
@@ -150,6 +151,7 @@ def test_scripts_update_functions_match_plain_update(module):
                                           for p in net.parameters()])
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert module.update_actor(actor, qf1, qf2, a_opt, alpha, data[0], eps_pi, *z)[2] is None  # alpha fixed: no loss
 
 
 def test_reconstructor_update_lowers_its_nll_and_touches_nothing_else():
@@ -170,7 +172,7 @@ def test_reconstructor_update_lowers_its_nll_and_touches_nothing_else():
     assert recon.nll(obs, other, mask.view(-1)).item() == pytest.approx(recon.nll(obs, past, mask.view(-1)).item())
 
 
-@pytest.mark.parametrize("k", [0, 4])
+@pytest.mark.parametrize("k", [0, 1, 4])
 def test_dosac_losses_match_reference(k):
     """Test that DoSAC's critic and actor losses equal a plain computation of Alg. 1 and the (K+1)-sample bound."""
     torch.manual_seed(0)
