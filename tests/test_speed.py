@@ -7,6 +7,7 @@ import shutil
 from types import SimpleNamespace
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -15,8 +16,9 @@ import dosac_continuous_action as dosac
 import sac_continuous_action as sac
 
 B, OBS, ACT = 64, 5, 2
-ENV = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (OBS,)),
-                      single_action_space=gym.spaces.Box(-2.0, 2.0, (ACT,)))
+ENV = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (OBS,)),  # an asymmetric box: the bias acts
+                      single_action_space=gym.spaces.Box(np.array([-2.0, -1.0], np.float32),
+                                                         np.array([2.0, 3.0], np.float32)))
 
 
 def ref_mlp(net, x):
