@@ -1,10 +1,13 @@
-"""Shared helpers: run a training script as a user would, read what it wrote."""
+"""Shared helpers: run a training script as a user would, read what it wrote; the spaces of a stand-in env."""
 import json
 import math
 import os
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
@@ -34,6 +37,13 @@ TINY_FLAGS = {
     "ppo_continuous_action.py": [*ON_POLICY_TINY, *EVAL_TINY],
     "rpo_continuous_action.py": [*ON_POLICY_TINY, *EVAL_TINY],
 }
+
+
+def env_spaces(obs_dim, action_space):
+    """What the scripts' networks read of a vector env: its single observation space (obs_dim unbounded dimensions)
+    and its single action space."""
+    return SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,)),
+                           single_action_space=action_space)
 
 
 def run_script(script, *flags, cwd, check=True, timeout=600, path=()):

@@ -1,6 +1,4 @@
 """ACE's parts: causal weights on data with a known answer, gradient dormancy, the soft reset, and smoke runs."""
-from types import SimpleNamespace
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,7 +6,7 @@ import torch
 import torch.nn as nn
 
 import ace_continuous_action as ace
-from conftest import ROOT, TINY, assert_eval_finite, read_summary, run_script, scalar_tags
+from conftest import ROOT, TINY, assert_eval_finite, env_spaces, read_summary, run_script, scalar_tags
 
 
 @pytest.mark.parametrize("method", ["directlingam", "sink_lasso"])
@@ -131,9 +129,7 @@ def test_directlingam_without_the_extra_says_what_to_install(tmp_path):
 def test_critic_output_layer_stays_fp32_in_both_precisions():
     """Test that ACE's critic computes its output layer in fp32: without autocast all of it is fp32, and under bf16
     autocast the trunk is bf16 and the output layer is not."""
-    env = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (3,)),
-                          single_action_space=gym.spaces.Box(-1, 1, (2,)))
-    q = ace.SoftQNetwork(env, hidden_dim=32)
+    q = ace.SoftQNetwork(env_spaces(3, gym.spaces.Box(-1, 1, (2,))), hidden_dim=32)
     x, a = torch.randn(8, 3), torch.rand(8, 2)
     with torch.no_grad():
         out = q(x, a)

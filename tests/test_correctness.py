@@ -14,7 +14,7 @@ import torch
 import checkpoints
 import confounding
 import experiment
-from conftest import last_scalar, read_summary, run_script
+from conftest import env_spaces, last_scalar, read_summary, run_script
 
 OFF_POLICY = ["sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
               "ddpg_continuous_action.py", "ace_continuous_action.py"]
@@ -249,9 +249,7 @@ def test_actor_squashes_onto_an_asymmetric_box(algo):
     its sampled action lies about its mean at the smallest std."""
     module = importlib.import_module(f"{algo}_continuous_action")
     low, high = np.array([-1.0, 0.0], np.float32), np.array([3.0, 2.0], np.float32)
-    env = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (3,)),
-                          single_action_space=gym.spaces.Box(low, high))
-    actor = module.Actor(env)
+    actor = module.Actor(env_spaces(3, gym.spaces.Box(low, high)))
     head = actor.fc_mean if algo == "ace" else actor.fc_mu
     x = torch.randn(4, 3)
     outputs = {}

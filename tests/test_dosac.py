@@ -1,7 +1,5 @@
 """DoSAC's estimator on a linear-Gaussian model with a closed form (method notes, section 6), its replay buffer, and
 smoke runs of every z source, K and backdoor action."""
-from types import SimpleNamespace
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -9,7 +7,7 @@ import torch
 
 import confounding
 import dosac_continuous_action as dosac
-from conftest import TINY, assert_eval_finite, read_summary, run_script
+from conftest import TINY, assert_eval_finite, env_spaces, read_summary, run_script
 
 
 def fit_reconstructor(n=20000, steps=3000, seed=0):
@@ -18,9 +16,7 @@ def fit_reconstructor(n=20000, steps=3000, seed=0):
     z = torch.randn(n, 2, generator=g)
     s = z.sum(1, keepdim=True) + 0.5 * torch.randn(n, 1, generator=g)
     torch.manual_seed(seed)
-    spaces = SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (1,)),
-                             single_action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
-    recon = dosac.Reconstructor(spaces, hidden_dim=64)
+    recon = dosac.Reconstructor(env_spaces(1, gym.spaces.Box(-1.0, 1.0, (1,))), hidden_dim=64)
     opt = torch.optim.Adam(recon.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 if i < steps * 2 // 3 else 0.1)
     for _ in range(steps):
@@ -95,10 +91,8 @@ def test_k_sample_log_density_approaches_closed_form_from_above():
 
 def test_actor_extra_z_matches_mixture_formula():
     """Test that InterventionalActor.get_action's K-sample log-density is the mixture over its own Gaussians."""
-    env = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (3,)),
-                          single_action_space=gym.spaces.Box(-2.0, 2.0, (2,)))
     torch.manual_seed(0)
-    actor = dosac.InterventionalActor(env, hidden_dim=16)
+    actor = dosac.InterventionalActor(env_spaces(3, gym.spaces.Box(-2.0, 2.0, (2,))), hidden_dim=16)
     obs, z0, extra = torch.randn(5, 3), torch.randn(5, 5), torch.randn(4, 5, 5)
     torch.manual_seed(1)
     action, log_pi, _ = actor.get_action(obs, z0, extra)
@@ -163,9 +157,7 @@ def test_replay_buffer_past_across_autoresets():
 def test_reconstructor_log_std_spans_its_range():
     """Test that p_phi's log std is squashed onto [LOG_STD_MIN, LOG_STD_MAX]: the midpoint at a zero pre-activation,
     the bounds at saturation."""
-    spaces = SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (3,)),
-                             single_action_space=gym.spaces.Box(-1.0, 1.0, (2,)))
-    recon = dosac.Reconstructor(spaces, hidden_dim=8)
+    recon = dosac.Reconstructor(env_spaces(3, gym.spaces.Box(-1.0, 1.0, (2,))), hidden_dim=8)
     lo, hi = dosac.LOG_STD_MIN, dosac.LOG_STD_MAX
     for pre, expected in ((0.0, (lo + hi) / 2), (50.0, hi), (-50.0, lo)):
         with torch.no_grad():
@@ -203,9 +195,8 @@ def test_sample_past_draws_uniformly_from_rows_with_a_past():
     rows, counts = np.unique(z[:, 0], return_counts=True)
     assert rows.tolist() == [1, 3, 5, 7, 9]
     np.testing.assert_allclose(counts / 4000, 0.2, atol=0.03)
-    spaces = SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (1,)),
-                             single_action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
-    z = dosac.sample_z("buffer", dosac.Reconstructor(spaces, hidden_dim=8), rb, torch.zeros(6, 1), 3)
+    recon = dosac.Reconstructor(env_spaces(1, gym.spaces.Box(-1.0, 1.0, (1,))), hidden_dim=8)
+    z = dosac.sample_z("buffer", recon, rb, torch.zeros(6, 1), 3)
     assert z.shape == (3, 6, 2) and set(z[..., 0].flatten().tolist()) <= {1, 3, 5, 7, 9}
     assert torch.equal(z[..., 1], -z[..., 0])
 

@@ -4,7 +4,6 @@ import importlib
 import math
 import os
 import shutil
-from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -14,11 +13,11 @@ import torch.nn.functional as F
 
 import dosac_continuous_action as dosac
 import sac_continuous_action as sac
+from conftest import env_spaces
 
 B, OBS, ACT = 64, 5, 2
-ENV = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, (OBS,)),  # an asymmetric box: the bias acts
-                      single_action_space=gym.spaces.Box(np.array([-2.0, -1.0], np.float32),
-                                                         np.array([2.0, 3.0], np.float32)))
+ENV = env_spaces(OBS, gym.spaces.Box(np.array([-2.0, -1.0], np.float32),  # asymmetric: the bias acts
+                                     np.array([2.0, 3.0], np.float32)))
 
 
 def ref_mlp(net, x):
