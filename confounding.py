@@ -253,8 +253,9 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._observation(obs), info
 
     def step(self, action):
-        row = np.concatenate([self.last_obs, np.asarray(action, dtype=self.past.dtype).ravel(), [1.0]])
-        self.past = np.concatenate([row[None], self.past[:-1]]).astype(self.past.dtype)  # the mask's 1.0: float64
+        row = np.concatenate([self.last_obs, np.asarray(action, dtype=self.past.dtype).ravel(),
+                              np.ones(1, self.past.dtype)])  # a float64 1.0 would promote the past to float64
+        self.past = np.concatenate([row[None], self.past[:-1]])
         obs, reward, terminated, truncated, info = self.env.step(action)
         return self._observation(obs), reward, terminated, truncated, info
 
