@@ -24,6 +24,21 @@ def test_causal_weights_favour_the_dimension_the_reward_depends_on(method):
     assert w[0] > 2.5 and w[0] > w[1] >= w[2] - 0.05
 
 
+def test_directlingam_finds_the_order_the_sink_regression_assumes():
+    """Test where the two methods part: with a state column caused by the reward (s_0 = r + small noise), the sink
+    regression, which takes r to be caused by everything else, puts r's variation on s_0 and leaves the actions
+    about equal weights, while DirectLiNGAM finds s_0 downstream of r and keeps r's action coefficients (2, 0.5):
+    weights 2 softmax(2, 0.5)."""
+    rng = np.random.default_rng(2)
+    n = 1000
+    a = rng.uniform(-1, 1, size=(n, 2))
+    r = 2 * a[:, 0] + 0.5 * a[:, 1] + 0.3 * rng.uniform(-1, 1, size=n)
+    s = np.stack([r + 0.05 * rng.uniform(-1, 1, size=n), rng.laplace(size=n)], 1)
+    e = np.exp([2.0, 0.5])
+    np.testing.assert_allclose(ace.causal_weights(s, a, r, "directlingam"), 2 * e / e.sum(), atol=0.02)
+    np.testing.assert_allclose(ace.causal_weights(s, a, r, "sink_lasso"), 1.0, atol=0.05)
+
+
 def test_equal_coefficients_give_unit_weights():
     """Test that a reward with no action effect gives weights of one (the softmax of equal coefficients)."""
     rng = np.random.default_rng(1)

@@ -148,6 +148,30 @@ class NewArgs(OldArgs):
     iv_lags: int = 0  # a flag added after the checkpoint was written
 
 
+def test_checkpointer_schedule_files_and_report(tmp_path):
+    """Test, in this process, that a fresh Checkpointer reports nothing saved and nothing restored, is due at each
+    multiple of --checkpoint-frequency reached (once, however far a step jumps) and never at 0 unless a signal asked,
+    and writes runs/<name>/checkpoint.pt with its .sum, whose size the report gives."""
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        run_dir = tmp_path / "runs" / "r"
+        ckpt = checkpoints.Checkpointer(str(run_dir), NewArgs(checkpoint_frequency=10), "sac_continuous_action.py")
+        assert ckpt.report() == {"count": 0, "seconds": 0.0, "bytes": 0, "envs_restored": None}
+        assert [s for s in range(1, 41) if ckpt.due(s)] == [10, 20, 30, 40]
+        assert ckpt.due(75) and not ckpt.due(79) and ckpt.due(80)
+        ckpt.save({"x": 1}, 80)
+        assert sorted(os.listdir(run_dir)) == ["checkpoint.pt", "checkpoint.pt.sum"]
+        report = ckpt.report()
+        assert report["count"] == 1 and report["bytes"] == os.path.getsize(run_dir / "checkpoint.pt")
+        never = checkpoints.Checkpointer(str(tmp_path / "n"), NewArgs(), "sac_continuous_action.py")
+        assert not any(never.due(s) for s in range(0, 100))
+        never._on_signal(signal.SIGTERM, None)
+        assert never.stop_requested and never.due(1)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
 def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, capsys):
     """Test that a checkpoint written before a script gained a flag resumes when the flag has its default (the old
     behaviour), and is refused when it has another value, or when a flag the checkpoint has is gone."""

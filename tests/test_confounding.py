@@ -181,6 +181,23 @@ def test_make_applies_confounder_and_is_reproducible():
     assert not isinstance(confounding.make("Pendulum-v1", confounding.Confounder("none")), ConfoundedAction)
 
 
+def test_make_gives_the_wrapper_its_seed_and_every_confounder_field():
+    """Test that make's seed seeds the confounder's draws (the same without a reset seed; another seed, others) and
+    that the wrapper carries each field of the confounder it was given, under History too."""
+    cfg = confounding.Confounder("ma", mean=0.2, std=0.3, rho=0.4, clip=False, horizon=2, ma_average=True,
+                                 shared=True, prob=0.1)
+
+    def draws(seed):
+        env = confounding.make("Pendulum-v1", cfg, seed=seed, history=1)
+        env.reset()
+        return np.array([env.step(np.zeros(1, np.float32))[-1]["u"] for _ in range(10)])
+
+    np.testing.assert_array_equal(draws(3), draws(3))
+    assert not np.array_equal(draws(3), draws(4))
+    env = confounding.make("Pendulum-v1", cfg, seed=3, history=1)
+    assert isinstance(env, confounding.History) and env.env.confounder == cfg
+
+
 @pytest.mark.parametrize("horizon, average", [(0, False), (3, False), (3, True), (6, True)])
 def test_ma_autocorrelation_and_marginal(horizon, average):
     """Test that MA(H) has lag-k autocorrelation (H + 1 - k) / (H + 1) for k <= H, near 0 beyond, and the stated

@@ -134,18 +134,28 @@ def _dead_pid():
 
 
 def test_checkpointer_removes_orphaned_temporary_files(tmp_path):
-    """Test that a Checkpointer removes the temporary files of dead processes, and keeps a live one's and others."""
+    """Test that a Checkpointer removes the temporary files of dead processes, and keeps a live one's (the live
+    process untouched: the check sends no signal) and others; remove_orphans returns what it removed."""
     run_dir = tmp_path / "runs" / "r"
     run_dir.mkdir(parents=True)
-    dead, live = _dead_pid(), os.getppid()
-    names = [f"checkpoint.pt.tmp{dead}", f"checkpoint.pt.sum.tmp{dead}", f"summary.json.tmp{dead}",
-             f"checkpoint.pt.tmp{live}", "notes.tmp123", "checkpoint.pt"]
-    for n in names:
-        (run_dir / n).write_text("x")
-    args = SimpleNamespace(checkpoint_frequency=0)
-    ckpt = checkpoints.Checkpointer(str(run_dir), args, "sac_continuous_action.py")
-    assert sorted(os.listdir(run_dir)) == sorted(names[3:])
-    assert ckpt.remove_orphans() == []
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        dead = _dead_pid()
+        names = [f"checkpoint.pt.tmp{dead}", f"checkpoint.pt.sum.tmp{dead}", f"summary.json.tmp{dead}",
+                 f"checkpoint.pt.tmp{live.pid}", "notes.tmp123", "checkpoint.pt", "checkpoint.pt.tmpx1"]
+        for n in names:
+            (run_dir / n).write_text("x")
+        args = SimpleNamespace(checkpoint_frequency=0)
+        ckpt = checkpoints.Checkpointer(str(run_dir), args, "sac_continuous_action.py")
+        assert sorted(os.listdir(run_dir)) == sorted(names[3:])
+        assert ckpt.remove_orphans() == []
+        with pytest.raises(subprocess.TimeoutExpired):  # still running a second later
+            live.wait(timeout=1)
+        (run_dir / f"summary.json.tmp{dead}").write_text("x")
+        assert ckpt.remove_orphans() == [f"summary.json.tmp{dead}"]
+    finally:
+        live.kill()
+        live.wait()
 
 
 def test_no_stray_files_tracked():

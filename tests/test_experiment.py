@@ -35,6 +35,19 @@ def test_every_script_takes_the_shared_flags_with_the_same_defaults(name, tmp_pa
         assert f"--{f.name.replace('_', '-')}" in proc.stdout, f.name
 
 
+def test_confounder_from_args_trains_on_the_training_flags_and_evaluates_on_the_eval_ones():
+    """Test that by default the confounder is the training one, whatever the --eval-confounder-* flags say; that the
+    evaluation one takes each eval flag given and the training value of the rest; and that clean training is
+    evaluated under the paper's iid noise unless an evaluation kind is given."""
+    args = dataclasses.replace(experiment.RunArgs(), confounder="ar1", confounder_std=0.4, confounder_rho=0.7,
+                               eval_confounder="episodic", eval_confounder_std=0.9)
+    assert experiment.confounder_from_args(args) == experiment.Confounder("ar1", std=0.4, rho=0.7)
+    assert experiment.confounder_from_args(args, evaluation=True) == experiment.Confounder("episodic", std=0.9,
+                                                                                            rho=0.7)
+    clean = dataclasses.replace(experiment.RunArgs(), confounder="none", confounder_std=0.4)
+    assert experiment.confounder_from_args(clean, evaluation=True) == experiment.Confounder("iid", std=0.4, rho=0.8)
+
+
 def test_progress_time_left_follows_the_recent_speed():
     """Test that the time left comes from a smoothed rate of the recent steps: after 100 fast steps (100/s) and 100
     slow ones (10/s), 800 steps are about 80 s away, not the 44 s the average since the start would say, and one fast

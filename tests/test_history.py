@@ -194,3 +194,43 @@ def test_lq_rollout_gain_is_the_slope_along_clean_rollouts():
     expected = -np.polyfit(states, actions, 1)[0]
     k_hat, _ = experiment.lq_rollout_gains(policy, None, 1, seed=2)
     assert k_hat == pytest.approx(expected, rel=1e-9) and abs(k_hat - 1.0) > 0.01
+
+
+def test_lq_gains_of_a_history_agent_pass_its_history_seed_and_critic_on():
+    """Test that lq_gains gives an agent with history the rollout gains of its own history length, seed and critic
+    (a policy that reads its past: the gain depends on the states visited), that the defaults are no history and
+    seed 0, and that the critic's greedy action is read at up to 200 states spread evenly over every visited one,
+    the first and the last included."""
+    def policy(x):
+        return -0.1 * x[:, :1] - 0.5 * x[:, -1:]  # history 0: a = -0.6 s; history 1: the last column is the mask
+
+    seen = []
+
+    def critic(x, a):
+        seen.append(np.asarray(x).copy())
+        return -((x[:, :1] + a - 0.3 * x[:, :1]) ** 2)[:, 0]
+
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(LQ_ID, rho=0.8, sigma=0.5)])
+    envs.reset(seed=0)
+    envs.step(np.zeros((1, 1), np.float32))
+    gains = experiment.lq_gains(policy, critic, envs, history=1, seed=2)
+    assert (gains["k_hat"], gains["k_critic"]) == experiment.lq_rollout_gains(policy, critic, 1, seed=2)
+    assert gains["k_hat"] != experiment.lq_rollout_gains(policy, None, 1, seed=0)[0]
+    assert experiment.lq_gains(policy, None, envs, history=1)["k_hat"] == experiment.lq_rollout_gains(policy, None, 1,
+                                                                                                        seed=0)[0]
+    assert experiment.lq_rollout_gains(policy, None, seed=2)[0] == pytest.approx(0.6, abs=1e-5)
+    assert experiment.lq_rollout_gains(policy, None, 1)[0] == experiment.lq_rollout_gains(policy, None, 1, seed=0)[0]
+    env, visited = make(LQ_ID, Confounder("none"), history=1), []
+    for i in range(experiment.LQ_ROLLOUT_EPISODES):
+        obs, _ = env.reset(seed=2 + experiment.EVAL_SEED_OFFSET + i)
+        for _ in range(50):
+            visited.append(obs)
+            obs, *_ = env.step(policy(obs[None])[0])
+    seen.clear()
+    experiment.lq_rollout_gains(policy, critic, 1, seed=2)
+    states, visited = seen[0][::experiment.LQ_ACTION_GRID], np.asarray(visited, np.float32)  # each state x actions
+    assert len(states) == experiment.LQ_CRITIC_STATES < len(visited)
+    np.testing.assert_array_equal(states[[0, -1]], visited[[0, -1]])
+    assert len(np.unique(visited, axis=0)) == len(visited)  # no state twice: each picked one has one row
+    rows = [int(np.flatnonzero((visited == s).all(1))[0]) for s in states]
+    assert rows == sorted(rows) and max(np.diff(rows)) <= 3

@@ -50,6 +50,33 @@ def test_draws_shift_into_lags_and_clear_at_episode_ends():
     assert iv.count == 4
 
 
+def test_draws_of_several_action_dimensions_keep_their_env_and_lag():
+    """Test that with two action dimensions each env's lags hold its own draws, newest first (the shift is along
+    the lags, never across envs or dimensions), and that dones given as 0 / 1 clear only the env that ended."""
+    iv = instruments.ExecutedActionIV(obs_dim=1, act_dim=2, num_envs=2, lags=2)
+    one = np.ones((2, 1))
+    draws = [np.array([[1.0, 2.0], [3.0, 4.0]]) + 10 * t for t in range(3)]
+    for d in draws:
+        iv.observe(one, np.ones((2, 2)), one, d, np.zeros(2, int))
+    np.testing.assert_array_equal(iv.history, np.stack(draws[::-1], 1))  # (env, lag, dimension): d_t, d_t-1, d_t-2
+    iv.observe(one, np.ones((2, 2)), one, draws[0], np.array([0, 1]))
+    np.testing.assert_array_equal(iv.history[1], 0.0)
+    np.testing.assert_array_equal(iv.history[0], [draws[0][0], draws[2][0], draws[1][0]])
+
+
+def test_fit_needs_more_rows_than_instruments():
+    """Test that fit refuses (False, nothing fitted) up to as many rows as instruments, L + 1 lags of draws and the
+    constant, and fits (True) from one row more."""
+    iv = instruments.ExecutedActionIV(obs_dim=1, act_dim=1, num_envs=1, lags=1)
+    rng = np.random.default_rng(0)
+    for _ in range(iv.zz.shape[0]):  # 3 instruments: (d_t, d_t-1, 1)
+        s, d = rng.normal(size=(1, 1)), rng.normal(size=(1, 1))
+        iv.observe(s, d, s + d, d, [False])
+        assert not iv.fit() and not iv.fitted
+    iv.observe(s, d, s + d, rng.normal(size=(1, 1)), [False])
+    assert iv.fit() is True and iv.fitted
+
+
 def test_executed_is_nominal_before_a_fit_and_clipped_to_its_bounds_after():
     """Test that before a fit (too few rows) the estimate is the nominal action, and that bounds clip it."""
     iv = instruments.ExecutedActionIV(1, 1, 1, lags=1, low=[-0.5], high=[0.5])

@@ -1,4 +1,6 @@
 """The known-answer environment ConfoundedLQ-v0 and its closed-form oracle (method notes, section 5)."""
+import inspect
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -63,6 +65,38 @@ def test_k_obs_with_process_noise():
     assert confounding.lq_k_obs(0.8, sigma_w=0.3) == pytest.approx(1.529, abs=1e-3)
 
 
+def test_closed_forms_default_to_the_default_env_and_a_deterministic_policy():
+    """Test that each closed form's defaults are ConfoundedLQ-v0's own (beta, sigma, sigma_w) and sigma_a = 0 (the
+    deterministic policy a = -k s), so that a call without them describes the env a user makes with none."""
+    env = inspect.signature(ConfoundedLQEnv).parameters
+    for f in (confounding.lq_stationary_cov, confounding.lq_stationary_reward, confounding.lq_return,
+              confounding.lq_slope, confounding.lq_k_obs):
+        ours = inspect.signature(f).parameters
+        assert {p: ours[p].default for p in ("beta", "sigma", "sigma_w")} == {p: env[p].default
+                                                                             for p in ("beta", "sigma", "sigma_w")}
+        assert ours["sigma_a"].default == 0.0, f.__name__
+
+
+def test_policy_noise_lowers_the_slope_and_the_confounded_gain():
+    """Test that the policy's own noise sigma_a adds (beta sigma_a)^2 / (1 - (1 - beta k)^2) to Var(s) and nothing
+    to Cov(s, u), so the slope c falls by that ratio, and that k_obs is the fixed point k = 1/beta + c(k) with it."""
+    k, rho, sigma_a = 1.5, 0.8, 0.4
+    p = confounding.lq_stationary_cov(k, rho)
+    gap = sigma_a**2 / (1.0 - (1.0 - k) ** 2)
+    assert confounding.lq_slope(k, rho, sigma_a=sigma_a) == pytest.approx(p[0, 1] / (p[0, 0] + gap), rel=1e-9)
+    k_obs = confounding.lq_k_obs(rho, sigma_a=sigma_a)
+    assert k_obs == pytest.approx(1.0 + confounding.lq_slope(k_obs, rho, sigma_a=sigma_a), abs=1e-9)
+    assert k_obs < confounding.lq_k_obs(rho) - 0.05
+
+
+@pytest.mark.parametrize("k", [0.0, 2.0, -0.5, 2.5])
+def test_stationary_covariance_refuses_gains_that_do_not_stabilise(k):
+    """Test that |1 - beta k| >= 1 (the edge included: a random walk has no stationary law) is refused."""
+    with pytest.raises(ValueError, match="does not stabilise"):
+        confounding.lq_stationary_cov(k, 0.8)
+    assert confounding.lq_stationary_cov(0.01, 0.8)[0, 0] > 0  # just inside
+
+
 def test_data_slope_measured_by_env_matches_closed_form():
     """Test that the slope c of u on s that the env measures on its own data is lq_slope's (rho / beta at k_obs)
     in the stationary regime (one long run without resets: 50-step episodes from s_0 ~ N(0, 1) give less)."""
@@ -114,6 +148,10 @@ def test_make_maps_confounder_flags_onto_the_env():
     assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("episodic", std=0.3)).unwrapped.rho == 1.0
     with pytest.raises(ValueError, match="carries its own zero-mean AR"):
         confounding.make("ConfoundedLQ-v0", confounding.Confounder("ma"))
+    for refused in (confounding.Confounder("ar1", mean=0.5), confounding.Confounder("ar1", shared=True)):
+        with pytest.raises(ValueError, match="carries its own zero-mean AR"):
+            confounding.make("ConfoundedLQ-v0", refused)
+    assert confounding.make("ConfoundedLQ-v0", confounding.Confounder("none"), beta=2.0).unwrapped.beta == 2.0
 
 
 def test_episodic_lq_holds_the_bias_drawn_at_reset():
