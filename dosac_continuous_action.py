@@ -298,13 +298,15 @@ def deterministic_action(actor, reconstructor, rb, x, z_source, m, seed):
     """The deterministic action of every evaluation: tanh(mean) with z at the reconstructor's mean E_phi[z | s]
     (recon_self, the paper's); in the marginal z sources, where training drew z independently of s, tanh(mean)
     averaged over m draws z_1..z_m from that source's own marginal, the same draws for every row and at every call
-    (a generator of its own, seeded by seed: training's random streams are untouched)."""
+    (a generator of its own, seeded by seed), and no action noise drawn: training's random streams are untouched."""
     if z_source == "recon_self":
-        return actor.get_action(x, reconstructor(x)[0])[2]
-    z = sample_z(z_source, reconstructor, rb, x[:1], m, np.random.default_rng(seed + 1),
-                 torch.Generator(x.device).manual_seed(seed + 1))  # (M, 1, z_dim)
-    xs, zs = x.repeat(m, 1), z.expand(m, len(x), z.shape[-1]).reshape(m * len(x), -1)  # (M * B, .): z_m for each row
-    return actor.get_action(xs, zs)[2].view(m, len(x), -1).mean(0)
+        xs, zs = x, reconstructor(x)[0]
+    else:
+        z = sample_z(z_source, reconstructor, rb, x[:1], m, np.random.default_rng(seed + 1),
+                     torch.Generator(x.device).manual_seed(seed + 1))  # (M, 1, z_dim)
+        xs, zs = x.repeat(m, 1), z.expand(m, len(x), z.shape[-1]).reshape(m * len(x), -1)  # (M * B, .): z_m each row
+    mean, _ = actor(xs, zs)
+    return (torch.tanh(mean) * actor.action_scale + actor.action_bias).view(-1, len(x), mean.shape[-1]).mean(0)
 
 def next_past(obs, next_obs, backdoor_actions, terminations, truncations):
     """The past (s_{t-1}, a_{t-1}, has_prev) of the next step's transitions, per env: this step's (s, a), or at an

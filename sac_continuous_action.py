@@ -337,8 +337,9 @@ if __name__ == "__main__":
         args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
 
     @torch.no_grad()
-    def policy(x):  # the deterministic action tanh(mean), used by every evaluation
-        return actor.get_action(torch.as_tensor(x, dtype=torch.float32, device=device))[2].cpu().numpy()
+    def policy(x):  # the deterministic action tanh(mean), used by every evaluation: no draw, so no training stream moves
+        mean, _ = actor(torch.as_tensor(x, dtype=torch.float32, device=device))
+        return (torch.tanh(mean) * actor.action_scale + actor.action_bias).cpu().numpy()
 
     @torch.no_grad()
     def critic(x, a):  # min of the twin critics: the LQ report's argmax_a Q(s, a)

@@ -60,16 +60,20 @@ def test_mujoco_vector_envs(script, workdir):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_same_seed_same_numbers(script, workdir):
-    """Test that the same seed and flags give identical summary numbers on CPU, and another seed does not."""
-    flags = [*TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "none", "--eval-confounder-std", "0.5",
-             "--eval-frequency", "0"]
-    runs = (("rep_a", 3), ("rep_b", 3)) + ((("rep_c", 4),) if script == "sac_continuous_action.py" else ())
-    for name, seed in runs:
-        run_script(script, *flags, "--seed", seed, "--run-name", f"{name}_{script}", cwd=workdir)
+    """Test that the same seed and flags give identical summary numbers on CPU, and another seed does not; and that
+    evaluating on the way (--eval-frequency) changes nothing the run learns: an evaluation draws from no training
+    stream."""
+    flags = [*TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "none", "--eval-confounder-std", "0.5"]
+    runs = (("rep_a", 3, "0"), ("rep_b", 3, "200")) + ((("rep_c", 4, "0"),) if script == "sac_continuous_action.py"
+                                                        else ())
+    for name, seed, every in runs:
+        run_script(script, *flags, "--seed", seed, "--eval-frequency", every, "--run-name", f"{name}_{script}",
+                   cwd=workdir)
     a, b = (read_summary(workdir, f"{n}_{script}") for n in ("rep_a", "rep_b"))
     for key in ("clean", "confounded", "sweep"):
         assert a["eval"][key] == b["eval"][key]
     assert a["train"] == b["train"]
+    assert not a["eval"]["periodic"] and len(b["eval"]["periodic"]) >= 2  # evaluations before the updates and between
     if script == "sac_continuous_action.py":  # the seed matters (one script suffices: the seeding code is shared)
         assert a["eval"]["clean"]["returns"] != read_summary(workdir, f"rep_c_{script}")["eval"]["clean"]["returns"]
     assert a["eval"]["confounder"]["kind"] == "iid" and a["eval"]["confounder"]["std"] == 0.5
