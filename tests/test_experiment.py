@@ -116,8 +116,11 @@ def headless_env(tmp_path):
 
 
 def run_headless(tmp_path, *flags, env_id="InvertedPendulum-v4"):
+    """A tiny SAC run in a fresh interpreter on a headless machine, with one evaluation episode each, clean and
+    confounded, and no sweep: the tests that use it are about the machine, not the evaluation."""
     return subprocess.run([sys.executable, str(ROOT / "sac_continuous_action.py"), *TINY_FLAGS["sac_continuous_action.py"],
-                           "--env-id", env_id, "--eval-frequency", "0", "--run-name", "h", *flags],
+                           "--env-id", env_id, "--eval-frequency", "0", "--eval-episodes", "1", "--eval-confounder-stds",
+                           "--run-name", "h", *flags],
                           cwd=tmp_path, env=headless_env(tmp_path), capture_output=True, text=True, timeout=600)
 
 
