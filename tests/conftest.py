@@ -22,8 +22,9 @@ sys.path.insert(0, str(ROOT))
 
 # tiny budgets that still reach every code path: random phase, updates, delayed actor steps, the logging branch
 # (every 100 iterations off-policy, every rollout on-policy), periodic and final evaluation, the sweep;
-# Pendulum's 200-step episodes end in truncations, which must bootstrap
-EVAL_TINY = ["--eval-frequency", "250", "--eval-episodes", "2", "--eval-confounder-stds", "0.3", "1.2"]
+# Pendulum's 200-step episodes end in truncations, which must bootstrap. One evaluation episode each (they were
+# half of a tiny run's time): the smoke test runs two, and evaluate's episodes are tested in-process
+EVAL_TINY = ["--eval-frequency", "250", "--eval-episodes", "1", "--eval-confounder-stds", "0.3", "1.2"]
 OFF_POLICY_TINY = ["--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--buffer-size", "1000"]
 ON_POLICY_TINY = ["--total-timesteps", "512", "--num-steps", "128", "--num-minibatches", "4", "--update-epochs", "2"]
 TINY = [*OFF_POLICY_TINY, "--hidden-dim", "32", *EVAL_TINY]  # SAC and DoSAC

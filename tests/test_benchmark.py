@@ -19,7 +19,7 @@ from conftest import ROOT
 
 SWEEP = ["--algos", "sac", "td3", "--env-ids", "Pendulum-v1", "--seeds", "1", "2", "--workers", "2"]
 TINY_RUN = ["--", "--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--eval-frequency",
-            "250", "--eval-episodes", "2", "--eval-confounder-stds", "0.5", "1.0"]
+            "250", "--eval-episodes", "1", "--eval-confounder-stds", "0.5", "1.0"]
 
 
 def sweep(*flags, cwd, env=None):

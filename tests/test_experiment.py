@@ -72,7 +72,8 @@ def test_progress_time_left_follows_the_recent_speed():
 
 
 def run_on_a_terminal(*flags):
-    """Runs a tiny SAC with stderr on a pseudo-terminal; returns what the terminal received."""
+    """Runs a tiny SAC (one evaluation episode each, no sweep: the bar is training's) with stderr on a
+    pseudo-terminal; returns what the terminal received."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a terminal's size: 24 x 120
     chunks = []
@@ -91,7 +92,8 @@ def run_on_a_terminal(*flags):
     reader.start()
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     proc = subprocess.run([sys.executable, str(ROOT / "sac_continuous_action.py"), *TINY_FLAGS["sac_continuous_action.py"],
-                           "--env-id", "Pendulum-v1", "--eval-frequency", "0", "--run-name", "tty", *flags],
+                           "--env-id", "Pendulum-v1", "--eval-frequency", "0", "--eval-episodes", "1",
+                           "--eval-confounder-stds", "--run-name", "tty", *flags],
                           stderr=slave, stdout=subprocess.DEVNULL, env=env, timeout=300, cwd=os.environ.get("TMPDIR", "/tmp"))
     os.close(slave)
     reader.join(timeout=10)

@@ -29,9 +29,10 @@ def test_smoke_reaches_every_path(script, workdir):
     """Test that a tiny run updates, logs, evaluates periodically and at the end, sweeps, saves, and writes finite numbers."""
     name = f"smoke_{script}"
     proc = run_script(script, *TINY_FLAGS[script], "--env-id", "Pendulum-v1", "--confounder", "ar1",
-                      "--no-confounder-clip", "--save-model", "--run-name", name, cwd=workdir)
+                      "--no-confounder-clip", "--save-model", "--eval-episodes", "2", "--run-name", name, cwd=workdir)
     summary = read_summary(workdir, name)
     assert_eval_finite(summary)
+    assert all(len(summary["eval"][k]["returns"]) == 2 for k in ("clean", "confounded"))
     assert summary["global_step"] in (500, 512)  # off-policy / on-policy (whole rollouts of 128)
     steps = [p["step"] for p in summary["eval"]["periodic"]]
     assert len(steps) == 2 and steps[-1] == summary["global_step"]
