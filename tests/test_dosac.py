@@ -239,11 +239,12 @@ def test_dosac_variants_smoke(env_id, z_source, k, backdoor, workdir):
 
 
 class LinearActor:
-    """A stand-in actor whose deterministic action is 0.5 s + z2 (the closed-form model's a without noise)."""
+    """A stand-in actor whose deterministic action tanh(mean) x scale + bias is 0.5 s + z2 (the closed-form model's a
+    without noise): its mean is atanh((0.5 s + z2) / scale), the scale wide enough for every value here."""
+    action_scale, action_bias = torch.tensor([10.0]), torch.tensor([0.0])
 
-    def get_action(self, x, z):
-        mean = 0.5 * x[:, :1] + z[:, 1:2]
-        return None, None, mean
+    def __call__(self, x, z):
+        return torch.atanh((0.5 * x[:, :1] + z[:, 1:2]) / self.action_scale), None
 
 
 @pytest.mark.parametrize("z_source, slope", [("recon_self", 0.944), ("recon_shuffled", 0.5), ("buffer", 0.5)])
