@@ -176,22 +176,27 @@ def test_lq_rollout_gains_agree_with_the_grid_for_a_memoryless_agent():
     assert rolled["k_obs"] == grid["k_obs"]
 
 
+def clean_rollouts(policy, history, seed):
+    """The observations and actions of lq_rollout_gains' clean episodes, rolled out here by hand (50 steps each)."""
+    env, observations, actions = make(LQ_ID, Confounder("none"), history=history), [], []
+    for i in range(experiment.LQ_ROLLOUT_EPISODES):
+        obs, _ = env.reset(seed=seed + experiment.EVAL_SEED_OFFSET + i)
+        for _ in range(50):
+            a = policy(obs[None])[0]
+            observations.append(obs)
+            actions.append(a[0])
+            obs, *_ = env.step(a)
+    return np.asarray(observations, np.float32), np.asarray(actions)
+
+
 def test_lq_rollout_gain_is_the_slope_along_clean_rollouts():
     """Test that for a policy that also reads the past (a = -s_t - 0.5 a_{t-1}, a_{t-1} its own last action) the
     rollout gain is the least-squares slope of a_t on s_t over the visited states, computed here by hand."""
     def policy(x):
         return -x[:, :1] - 0.5 * x[:, 2:3]  # obs (s_t, s_{t-1}, a_{t-1}, has)
 
-    env = make(LQ_ID, Confounder("none"), history=1)
-    states, actions = [], []
-    for i in range(experiment.LQ_ROLLOUT_EPISODES):
-        obs, _ = env.reset(seed=2 + experiment.EVAL_SEED_OFFSET + i)
-        for _ in range(50):
-            a = policy(obs[None])[0]
-            states.append(obs[0])
-            actions.append(a[0])
-            obs, *_ = env.step(a)
-    expected = -np.polyfit(states, actions, 1)[0]
+    observations, actions = clean_rollouts(policy, 1, seed=2)
+    expected = -np.polyfit(observations[:, 0], actions, 1)[0]
     k_hat, _ = experiment.lq_rollout_gains(policy, None, 1, seed=2)
     assert k_hat == pytest.approx(expected, rel=1e-9) and abs(k_hat - 1.0) > 0.01
 
@@ -220,15 +225,10 @@ def test_lq_gains_of_a_history_agent_pass_its_history_seed_and_critic_on():
                                                                                                         seed=0)[0]
     assert experiment.lq_rollout_gains(policy, None, seed=2)[0] == pytest.approx(0.6, abs=1e-5)
     assert experiment.lq_rollout_gains(policy, None, 1)[0] == experiment.lq_rollout_gains(policy, None, 1, seed=0)[0]
-    env, visited = make(LQ_ID, Confounder("none"), history=1), []
-    for i in range(experiment.LQ_ROLLOUT_EPISODES):
-        obs, _ = env.reset(seed=2 + experiment.EVAL_SEED_OFFSET + i)
-        for _ in range(50):
-            visited.append(obs)
-            obs, *_ = env.step(policy(obs[None])[0])
+    visited, _ = clean_rollouts(policy, 1, seed=2)
     seen.clear()
     experiment.lq_rollout_gains(policy, critic, 1, seed=2)
-    states, visited = seen[0][::experiment.LQ_ACTION_GRID], np.asarray(visited, np.float32)  # each state x actions
+    states = seen[0][::experiment.LQ_ACTION_GRID]  # each state x the action grid
     assert len(states) == experiment.LQ_CRITIC_STATES < len(visited)
     np.testing.assert_array_equal(states[[0, -1]], visited[[0, -1]])
     assert len(np.unique(visited, axis=0)) == len(visited)  # no state twice: each picked one has one row
