@@ -65,6 +65,11 @@ def test_dormant_ratio_counts_neurons_with_small_gradients():
     assert ace.dormant_ratio(net, 0.05) == pytest.approx(3 / 10)
     second.weight.grad[3] = 0.2  # norm 0.4 against a layer mean of (4 x 2 + 0.4) / 6 = 1.4: above 5%
     assert ace.dormant_ratio(net, 0.05) == pytest.approx(2 / 10)
+    # a score exactly at the threshold is not dormant: strictly below, as ACE's code (cal_dormant_grad) counts
+    first.weight.grad, first.bias.grad = torch.zeros(4, 3), torch.zeros(4)
+    first.weight.grad[:, 0] = torch.tensor([1.0, 3.0, 2.0, 2.0])  # mean 2, threshold 0.5 x 2 = 1: the first ties
+    second.weight.grad, second.bias.grad = torch.ones(6, 4), torch.zeros(6)
+    assert ace.dormant_ratio(net, 0.5) == 0.0
 
 
 def test_dormant_ratio_of_signed_gradients_at_the_default_threshold():

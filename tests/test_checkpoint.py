@@ -148,48 +148,102 @@ class NewArgs(OldArgs):
     iv_lags: int = 0  # a flag added after the checkpoint was written
 
 
-def test_checkpointer_schedule_files_and_report(tmp_path):
-    """Test, in this process, that a fresh Checkpointer reports nothing saved and nothing restored, is due at each
-    multiple of --checkpoint-frequency reached (once, however far a step jumps) and never at 0 unless a signal asked,
-    and writes runs/<name>/checkpoint.pt with its .sum, whose size the report gives."""
+@pytest.fixture
+def own_signal_handlers():
+    """A Checkpointer made in the test process installs its SIGTERM / SIGINT handlers there: put pytest's back."""
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        run_dir = tmp_path / "runs" / "r"
-        ckpt = checkpoints.Checkpointer(str(run_dir), NewArgs(checkpoint_frequency=10), "sac_continuous_action.py")
-        assert ckpt.report() == {"count": 0, "seconds": 0.0, "bytes": 0, "envs_restored": None}
-        assert [s for s in range(1, 41) if ckpt.due(s)] == [10, 20, 30, 40]
-        assert ckpt.due(75) and not ckpt.due(79) and ckpt.due(80)
-        ckpt.save({"x": 1}, 80)
-        assert sorted(os.listdir(run_dir)) == ["checkpoint.pt", "checkpoint.pt.sum"]
-        report = ckpt.report()
-        assert report["count"] == 1 and report["bytes"] == os.path.getsize(run_dir / "checkpoint.pt")
-        never = checkpoints.Checkpointer(str(tmp_path / "n"), NewArgs(), "sac_continuous_action.py")
-        assert not any(never.due(s) for s in range(0, 100))
-        never._on_signal(signal.SIGTERM, None)
-        assert never.stop_requested and never.due(1)
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+    yield
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
 
 
-def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, capsys):
+def test_checkpointer_schedule_files_and_report(tmp_path, own_signal_handlers, capsys):
+    """Test, in this process, that a fresh Checkpointer reports nothing saved and nothing restored, is due at each
+    multiple of --checkpoint-frequency reached (once, however far a step jumps) and never at 0 unless a signal asked
+    (saying so on stderr; a second signal stops at once), and writes runs/<name>/checkpoint.pt with its .sum, whose
+    size the report gives."""
+    run_dir = tmp_path / "runs" / "r"
+    ckpt = checkpoints.Checkpointer(str(run_dir), NewArgs(checkpoint_frequency=10), "sac_continuous_action.py")
+    assert ckpt.report() == {"count": 0, "seconds": 0.0, "bytes": 0, "envs_restored": None}
+    assert [s for s in range(1, 41) if ckpt.due(s)] == [10, 20, 30, 40]
+    assert ckpt.due(75) and not ckpt.due(79) and ckpt.due(80)
+    ckpt.save({"x": 1}, 80)
+    assert sorted(os.listdir(run_dir)) == ["checkpoint.pt", "checkpoint.pt.sum"]
+    report = ckpt.report()
+    assert report["count"] == 1 and report["bytes"] == os.path.getsize(run_dir / "checkpoint.pt")
+    never = checkpoints.Checkpointer(str(tmp_path / "n"), NewArgs(), "sac_continuous_action.py")
+    assert not any(never.due(s) for s in range(0, 100))
+    never._on_signal(signal.SIGTERM, None)
+    assert never.stop_requested and never.due(1)
+    assert capsys.readouterr().err == f"\nSIGTERM: checkpointing at the end of this step, then exiting ({EXIT_INTERRUPTED})\n"
+    with pytest.raises(KeyboardInterrupt):
+        never._on_signal(signal.SIGINT, None)
+
+
+def test_checkpointer_load_falls_back_refuses_and_starts_over(tmp_path, own_signal_handlers, capsys):
+    """Test, in this process, what load does with each state of the run folder: the latest checkpoint (the one
+    before kept as checkpoint.prev.pt); the previous one when the latest is truncated or its .sum is gone; one
+    error line when both are damaged, or the checkpoint is another script's, naming how many flags differ; and
+    with --no-resume nothing loaded and every checkpoint removed."""
+    run_dir = tmp_path / "run"
+    script = "sac_continuous_action.py"
+
+    def load(args=NewArgs(), by=script):
+        state = checkpoints.Checkpointer(str(run_dir), args, by).load()
+        return state, capsys.readouterr().err
+
+    for x, step in ((1, 10), (2, 20)):
+        checkpoints.Checkpointer(str(run_dir), NewArgs(), script).save({"x": x}, step)
+    assert sorted(os.listdir(run_dir)) == ["checkpoint.prev.pt", "checkpoint.prev.pt.sum", "checkpoint.pt",
+                                           "checkpoint.pt.sum"]
+    assert load() == ({"x": 2}, f"resuming from {run_dir}/checkpoint.pt at step 20\n")
+    latest, previous = run_dir / "checkpoint.pt", run_dir / "checkpoint.prev.pt"
+    whole = latest.read_bytes()
+    latest.write_bytes(whole[:100])
+    state, err = load()
+    assert state == {"x": 1} and err == (f"warning: {latest} is not usable: size 100 bytes, {len(whole)} expected "
+                                         f"(truncated?); trying the previous one\n"
+                                         f"resuming from {previous} at step 10\n")
+    latest.write_bytes(whole)
+    os.rename(f"{latest}.sum", tmp_path / "sum")
+    state, err = load()
+    assert state == {"x": 1} and f"{latest} is not usable: no readable .sum beside it" in err
+    os.rename(tmp_path / "sum", f"{latest}.sum")
+    with pytest.raises(SystemExit) as other_script:
+        load(by="td3_continuous_action.py")
+    assert other_script.value.code == 2
+    assert (f"{latest} was written by {script} (format {checkpoints.CHECKPOINT_FORMAT}), not by "
+            f"td3_continuous_action.py (format {checkpoints.CHECKPOINT_FORMAT})") in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        load(NewArgs(hidden_dim=64, iv_lags=3))
+    assert "other flags (--hidden-dim 32, not 64 and 1 more);" in capsys.readouterr().err
+    for path in (latest, previous):
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF  # same size, wrong CRC
+        path.write_bytes(bytes(data))
+    with pytest.raises(SystemExit) as none_left:
+        load()
+    err = capsys.readouterr().err
+    assert none_left.value.code == 2 and err.count("CRC-32 mismatch (corrupted); trying the previous one") == 2
+    assert f"no valid checkpoint left in {run_dir}; rerun with --no-resume" in err
+    assert load(NewArgs(resume=False)) == (None, f"--no-resume: starting over; removing the checkpoints in {run_dir}\n")
+    assert os.listdir(run_dir) == []
+    assert load() == (None, "")  # nothing to resume from
+
+
+def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, own_signal_handlers, capsys):
     """Test that a checkpoint written before a script gained a flag resumes when the flag has its default (the old
     behaviour), and is refused when it has another value, or when a flag the checkpoint has is gone."""
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        run_dir = str(tmp_path / "run")
-        checkpoints.Checkpointer(run_dir, OldArgs(), "sac_continuous_action.py").save({"x": 1}, 10)
-        assert checkpoints.Checkpointer(run_dir, NewArgs(), "sac_continuous_action.py").load() == {"x": 1}
-        with pytest.raises(SystemExit) as refused:
-            checkpoints.Checkpointer(run_dir, NewArgs(iv_lags=3), "sac_continuous_action.py").load()
-        assert refused.value.code == 2 and "other flags (--iv-lags None, not 3)" in capsys.readouterr().err
-        checkpoints.Checkpointer(run_dir, NewArgs(), "sac_continuous_action.py").save({"x": 2}, 20)
-        with pytest.raises(SystemExit):
-            checkpoints.Checkpointer(run_dir, OldArgs(), "sac_continuous_action.py").load()
-        assert "other flags (--iv-lags 0, not None)" in capsys.readouterr().err
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+    run_dir = str(tmp_path / "run")
+    checkpoints.Checkpointer(run_dir, OldArgs(), "sac_continuous_action.py").save({"x": 1}, 10)
+    assert checkpoints.Checkpointer(run_dir, NewArgs(), "sac_continuous_action.py").load() == {"x": 1}
+    with pytest.raises(SystemExit) as refused:
+        checkpoints.Checkpointer(run_dir, NewArgs(iv_lags=3), "sac_continuous_action.py").load()
+    assert refused.value.code == 2 and "other flags (--iv-lags None, not 3)" in capsys.readouterr().err
+    checkpoints.Checkpointer(run_dir, NewArgs(), "sac_continuous_action.py").save({"x": 2}, 20)
+    with pytest.raises(SystemExit):
+        checkpoints.Checkpointer(run_dir, OldArgs(), "sac_continuous_action.py").load()
+    assert "other flags (--iv-lags 0, not None)" in capsys.readouterr().err
 
 
 def test_killed_sweep_resumes_its_runs(tmp_path):

@@ -46,6 +46,14 @@ def test_confounder_from_args_trains_on_the_training_flags_and_evaluates_on_the_
                                                                                             rho=0.7)
     clean = dataclasses.replace(experiment.RunArgs(), confounder="none", confounder_std=0.4)
     assert experiment.confounder_from_args(clean, evaluation=True) == experiment.Confounder("iid", std=0.4, rho=0.8)
+    # every training field off its default reaches both, in its own place; a memory kind is evaluated as trained
+    every = dataclasses.replace(experiment.RunArgs(), confounder="ma", confounder_mean=0.1, confounder_std=0.3,
+                                confounder_rho=0.6, confounder_clip=False, confounder_horizon=7,
+                                confounder_ma_average=True, confounder_shared=True, confounder_prob=0.25)
+    trained = experiment.Confounder("ma", 0.1, 0.3, 0.6, clip=False, horizon=7, ma_average=True, shared=True,
+                                    prob=0.25)
+    assert experiment.confounder_from_args(every) == trained
+    assert experiment.confounder_from_args(every, evaluation=True) == trained
 
 
 def test_progress_time_left_follows_the_recent_speed():
