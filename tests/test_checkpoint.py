@@ -8,8 +8,10 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import checkpoints
@@ -180,9 +182,10 @@ def test_checkpointer_schedule_files_and_report(tmp_path, own_signal_handlers, c
         never._on_signal(signal.SIGINT, None)
 
 
-def test_checkpointer_load_falls_back_refuses_and_starts_over(tmp_path, own_signal_handlers, capsys):
-    """Test, in this process, what load does with each state of the run folder: the latest checkpoint (the one
-    before kept as checkpoint.prev.pt); the previous one when the latest is truncated or its .sum is gone; one
+def test_checkpointer_load_falls_back_refuses_and_starts_over(tmp_path, own_signal_handlers, capsys, monkeypatch):
+    """Test, in this process, what save writes (the checkpoint, its .sum with size, CRC-32 and step; the one before
+    kept as checkpoint.prev.pt; the seconds spent, summed) and what load does with each state of the run folder: the
+    latest checkpoint, numpy state included; the previous one when the latest is truncated or its .sum is gone; one
     error line when both are damaged, or the checkpoint is another script's, naming how many flags differ; and
     with --no-resume nothing loaded and every checkpoint removed."""
     run_dir = tmp_path / "run"
@@ -192,22 +195,31 @@ def test_checkpointer_load_falls_back_refuses_and_starts_over(tmp_path, own_sign
         state = checkpoints.Checkpointer(str(run_dir), args, by).load()
         return state, capsys.readouterr().err
 
-    for x, step in ((1, 10), (2, 20)):
-        checkpoints.Checkpointer(str(run_dir), NewArgs(), script).save({"x": x}, step)
+    clock = iter(range(100))  # each save's time is its own end minus start: one tick here
+    monkeypatch.setattr(checkpoints.time, "time", lambda: float(next(clock)))
+    ckpt = checkpoints.Checkpointer(str(run_dir), NewArgs(), script)
+    for x, step in ((1, 10), (2, 20)):  # numpy in the state, as the RNG states are: not torch's weights_only
+        ckpt.save({"x": x, "rng": np.random.default_rng(x).bit_generator.state, "a": np.arange(x)}, step)
+    assert ckpt.report()["seconds"] == 2.0 and ckpt.report()["count"] == 2
     assert sorted(os.listdir(run_dir)) == ["checkpoint.prev.pt", "checkpoint.prev.pt.sum", "checkpoint.pt",
                                            "checkpoint.pt.sum"]
-    assert load() == ({"x": 2}, f"resuming from {run_dir}/checkpoint.pt at step 20\n")
     latest, previous = run_dir / "checkpoint.pt", run_dir / "checkpoint.prev.pt"
     whole = latest.read_bytes()
+    assert json.loads((run_dir / "checkpoint.pt.sum").read_text()) == {"size": len(whole), "crc32": zlib.crc32(whole),
+                                                                       "global_step": 20}
+    assert checkpoints._crc32(latest, chunk=7) == zlib.crc32(whole)  # carried over the chunks
+    state, err = load()
+    assert (state["x"], state["a"].tolist(), err) == (2, [0, 1], f"resuming from {latest} at step 20\n")
+    assert state["rng"] == np.random.default_rng(2).bit_generator.state
     latest.write_bytes(whole[:100])
     state, err = load()
-    assert state == {"x": 1} and err == (f"warning: {latest} is not usable: size 100 bytes, {len(whole)} expected "
+    assert state["x"] == 1 and err == (f"warning: {latest} is not usable: size 100 bytes, {len(whole)} expected "
                                          f"(truncated?); trying the previous one\n"
                                          f"resuming from {previous} at step 10\n")
     latest.write_bytes(whole)
     os.rename(f"{latest}.sum", tmp_path / "sum")
     state, err = load()
-    assert state == {"x": 1} and f"{latest} is not usable: no readable .sum beside it" in err
+    assert state["x"] == 1 and f"{latest} is not usable: no readable .sum beside it" in err
     os.rename(tmp_path / "sum", f"{latest}.sum")
     with pytest.raises(SystemExit) as other_script:
         load(by="td3_continuous_action.py")
