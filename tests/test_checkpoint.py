@@ -159,11 +159,16 @@ def own_signal_handlers():
         signal.signal(sig, handler)
 
 
-def test_checkpointer_schedule_files_and_report(tmp_path, own_signal_handlers, capsys):
-    """Test, in this process, that a fresh Checkpointer reports nothing saved and nothing restored, is due at each
-    multiple of --checkpoint-frequency reached (once, however far a step jumps) and never at 0 unless a signal asked
-    (saying so on stderr; a second signal stops at once), and writes runs/<name>/checkpoint.pt with its .sum, whose
-    size the report gives."""
+def test_checkpointer_schedule_files_and_report(tmp_path, own_signal_handlers, capsys, monkeypatch):
+    """Test the Checkpointer in this process (mutation testing maps these lines; the subprocess tests check the
+    scripts' use of it): a fresh one reports nothing saved and nothing restored, is due at each multiple of
+    --checkpoint-frequency reached (once, however far a step jumps) and never at 0 unless a signal asked (saying so on
+    stderr; a second signal stops at once), and writes runs/<name>/checkpoint.pt with its .sum, whose size the report
+    gives. Then what save writes (the .sum's size, CRC-32 and step; the one before kept as checkpoint.prev.pt; the
+    seconds spent, summed) and what load does with each state of the run folder: the latest checkpoint, numpy state
+    included; the previous one when the latest is truncated or its .sum is gone; one error line when both are damaged,
+    or the checkpoint is another script's, naming how many flags differ; with --no-resume nothing loaded and every
+    checkpoint removed."""
     run_dir = tmp_path / "runs" / "r"
     ckpt = checkpoints.Checkpointer(str(run_dir), NewArgs(checkpoint_frequency=10), "sac_continuous_action.py")
     assert ckpt.report() == {"count": 0, "seconds": 0.0, "bytes": 0, "envs_restored": None}
@@ -181,13 +186,7 @@ def test_checkpointer_schedule_files_and_report(tmp_path, own_signal_handlers, c
     with pytest.raises(KeyboardInterrupt):
         never._on_signal(signal.SIGINT, None)
 
-
-def test_checkpointer_load_falls_back_refuses_and_starts_over(tmp_path, own_signal_handlers, capsys, monkeypatch):
-    """Test, in this process, what save writes (the checkpoint, its .sum with size, CRC-32 and step; the one before
-    kept as checkpoint.prev.pt; the seconds spent, summed) and what load does with each state of the run folder: the
-    latest checkpoint, numpy state included; the previous one when the latest is truncated or its .sum is gone; one
-    error line when both are damaged, or the checkpoint is another script's, naming how many flags differ; and
-    with --no-resume nothing loaded and every checkpoint removed."""
+    # save and load, in a run folder of their own
     run_dir = tmp_path / "run"
     script = "sac_continuous_action.py"
 
@@ -241,6 +240,8 @@ def test_checkpointer_load_falls_back_refuses_and_starts_over(tmp_path, own_sign
     assert load(NewArgs(resume=False)) == (None, f"--no-resume: starting over; removing the checkpoints in {run_dir}\n")
     assert os.listdir(run_dir) == []
     assert load() == (None, "")  # nothing to resume from
+
+
 
 
 def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, own_signal_handlers, capsys):

@@ -56,10 +56,15 @@ def test_confounder_from_args_trains_on_the_training_flags_and_evaluates_on_the_
     assert experiment.confounder_from_args(every, evaluation=True) == trained
 
 
-def test_progress_time_left_follows_the_recent_speed():
+def test_progress_time_left_follows_the_recent_speed(monkeypatch):
     """Test that the time left comes from a smoothed rate of the recent steps: after 100 fast steps (100/s) and 100
     slow ones (10/s), 800 steps are about 80 s away, not the 44 s the average since the start would say, and one fast
     step more does not make it 8 s; that the bar shows the steps, the rate and the last return; nan without a rate."""
+    import tqdm
+
+    # tqdm's default write lock holds a multiprocessing lock that forked processes share: one killed while writing
+    # (a mutation test's worker at its time limit) would leave it held for every later fork; a lock of this one's own
+    monkeypatch.setattr(tqdm.tqdm, "_lock", threading.RLock(), raising=False)
     progress = experiment.Progress(1000, enabled=True, interval=0)
     clock = [0.0]
     progress.bar._time = lambda: clock[0]
