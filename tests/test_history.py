@@ -92,8 +92,8 @@ class Options(gym.Env):
 
 def test_history_defaults_spec_dtypes_and_reset_options():
     """Test that History keeps one transition by default, records its length in the spec (gym.make(spec) rebuilds
-    it), keeps a float32 env's observations, space and state float32 (float64 actions too), and passes reset's
-    options on."""
+    it), keeps a float32 env's observations, space and state float32 (float64 actions too) and a float64 env's float64,
+    and passes reset's options on."""
     env = History(gym.make("Pendulum-v1"))
     assert env.length == 1 and env.observation_space.shape == (3 + 1 * (3 + 1 + 1),)
     env = History(gym.make("Pendulum-v1"), length=3)
@@ -105,6 +105,12 @@ def test_history_defaults_spec_dtypes_and_reset_options():
     obs2 = wrapped.step(np.array([0.3]))[0]
     assert obs.dtype == obs2.dtype == wrapped.observation_space.dtype == wrapped.past.dtype == np.float32
     assert wrapped.last_obs.dtype == np.float32 and obs2 in wrapped.observation_space
+    # a float64 env (MuJoCo's observations are) keeps float64: its space, its past and what it returns
+    wide = History(gym.wrappers.TransformObservation(Options(), lambda o: o.astype(np.float64),
+                                                     gym.spaces.Box(-1.0, 1.0, (2,), np.float64)))
+    obs, _ = wide.reset(seed=0)
+    assert obs.dtype == wide.observation_space.dtype == wide.past.dtype == np.float64
+    assert wide.step(np.array([0.3]))[0] in wide.observation_space
 
 
 def test_evaluation_sees_the_history_from_each_episodes_seed():

@@ -120,6 +120,9 @@ def test_executed_bounds_follow_the_confounder():
     assert confounding.executed_bounds(confounding.LQ_ID, confounding.Confounder("ar1", std=0.5), box) == (None, None)
     unclipped = confounding.Confounder("iid", std=0.5, clip=False)
     assert confounding.executed_bounds("Hopper-v4", unclipped, box) == (None, None)
+    # no confounder: a + u is a, in the box, clipped or not
+    low, _ = confounding.executed_bounds("Hopper-v4", confounding.Confounder("none", clip=False), box)
+    assert low.tolist() == [-1.0, -1.0]
 
 
 IV_FLAGS = ["--env-id", "ConfoundedLQ-v0", "--confounder", "ar1", "--confounder-rho", "0.8", "--critic-action", "iv",

@@ -75,6 +75,10 @@ def test_closed_forms_default_to_the_default_env_and_a_deterministic_policy():
         assert {p: ours[p].default for p in ("beta", "sigma", "sigma_w")} == {p: env[p].default
                                                                              for p in ("beta", "sigma", "sigma_w")}
         assert ours["sigma_a"].default == 0.0, f.__name__
+        # and a call leaving them out gives what a call naming the env's values gives (not only the signature says so)
+        given = (1.5, 0.8) if "k" in ours else (0.8,)
+        named = {p: env[p].default for p in ("beta", "sigma", "sigma_w")}
+        np.testing.assert_array_equal(f(*given), f(*given, **named, sigma_a=0.0), err_msg=f.__name__)
 
 
 def test_policy_noise_lowers_the_slope_and_the_confounded_gain():
