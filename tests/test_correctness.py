@@ -252,15 +252,17 @@ def test_replay_buffer_stores_wraps_samples_and_restores(algo):
         torch.testing.assert_close(a, b)
 
 
-@pytest.mark.parametrize("algo", ["td3", "ddpg", "ace"])
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "ace", "sac", "dosac"])
 def test_actor_squashes_onto_an_asymmetric_box(algo):
     """Test that the actor's tanh output spans the action box [low, high] (low -1, 0; high 3, 2): the midpoint at a
-    zero pre-activation, the bounds at saturation; ACE's log std spans [LOG_STD_MIN, LOG_STD_MAX] the same way and
-    its sampled action lies about its mean at the smallest std."""
+    zero pre-activation, the bounds at saturation (SAC's, DoSAC's and ACE's: the deterministic action get_action
+    returns); ACE's log std spans [LOG_STD_MIN, LOG_STD_MAX] the same way and its sampled action lies about its mean
+    at the smallest std."""
     module = importlib.import_module(f"{algo}_continuous_action")
     low, high = np.array([-1.0, 0.0], np.float32), np.array([3.0, 2.0], np.float32)
-    actor = module.Actor(env_spaces(3, gym.spaces.Box(low, high)))
-    head = actor.fc_mean if algo == "ace" else actor.fc_mu
+    envs = env_spaces(3, gym.spaces.Box(low, high))
+    actor = module.InterventionalActor(envs) if algo == "dosac" else module.Actor(envs)
+    head = actor.fc_mu if algo in ("td3", "ddpg") else actor.fc_mean
     x = torch.randn(4, 3)
     outputs = {}
     for pre in (0.0, 50.0, -50.0):
@@ -273,6 +275,10 @@ def test_actor_squashes_onto_an_asymmetric_box(algo):
                 action, _, mean = actor.get_action(x, torch.ones(2))
                 _, log_std = actor(x)
                 outputs[pre] = mean, log_std
+            elif algo == "sac":
+                outputs[pre] = actor.get_action(x)[2], None
+            elif algo == "dosac":
+                outputs[pre] = actor.get_action(x, torch.randn(4, module.z_dim(envs)))[2], None
             else:
                 outputs[pre] = actor(x), None
     torch.testing.assert_close(outputs[0.0][0], torch.tensor([[1.0, 1.0]]).expand(4, 2))

@@ -1,5 +1,6 @@
 """The optimised updates of SAC and DoSAC (closed-form log-density, in-place ReLU, fused Adam, frozen critics in
 the actor step, one fused Polyak step, optional torch.compile) against a straightforward reference on a fixed batch."""
+import copy
 import importlib
 import math
 import os
@@ -156,14 +157,25 @@ def test_scripts_update_functions_match_plain_update(module):
 
 
 def test_reconstructor_update_lowers_its_nll_and_touches_nothing_else():
-    """Test that DoSAC's update_reconstructor steps only the reconstructor, on the masked NLL of the real past."""
+    """Test that DoSAC's update_reconstructor steps only the reconstructor, on the masked NLL of the real past, in
+    fp32 by default."""
     torch.manual_seed(0)
     recon = dosac.Reconstructor(ENV, 32)
     opt = torch.optim.Adam(list(recon.parameters()), lr=1e-2)
     obs = torch.randn(B, OBS)
     past, mask = torch.cat([obs, torch.zeros(B, ACT)], 1) * 0.5 + 1.0, torch.ones(B, 1)
     mask[:8] = 0.0
+    # its first step is one fp32 Adam step on that NLL (bf16 only when asked)
+    ref = copy.deepcopy(recon)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+    ref_nll = ref.nll(obs, past, mask.view(-1))
+    ref_opt.zero_grad()
+    ref_nll.backward()
+    ref_opt.step()
     first = dosac.update_reconstructor(recon, opt, obs, past, mask).item()
+    assert first == ref_nll.item()
+    for p, p_ref in zip(recon.parameters(), ref.parameters()):
+        torch.testing.assert_close(p, p_ref)
     for _ in range(50):
         last = dosac.update_reconstructor(recon, opt, obs, past, mask).item()
     assert last < first - 1.0
