@@ -24,6 +24,22 @@ def test_causal_weights_favour_the_dimension_the_reward_depends_on(method):
     assert w[0] > 2.5 and w[0] > w[1] >= w[2] - 0.05
 
 
+def test_sink_regression_ignores_offsets_and_survives_large_coefficients():
+    """Test that shifting every column (states, actions, reward) by a constant leaves the sink regression's weights as
+    they were (the coefficients are those of centred data), and that a reward 400 times an action gives finite
+    weights, all on that action (the softmax is taken after subtracting the largest coefficient)."""
+    method = "sink_lasso"
+    rng = np.random.default_rng(3)
+    n = 2000
+    s, a = rng.laplace(size=(n, 2)), rng.uniform(-1, 1, size=(n, 2))
+    r = 1.5 * a[:, 0] + 0.5 * s[:, 1] + 0.2 * rng.laplace(size=n)
+    centred = ace.causal_weights(s, a, r, method)
+    np.testing.assert_allclose(ace.causal_weights(s + [5.0, -3.0], a + [2.0, 1.0], r + 7.0, method), centred,
+                               atol=1e-6)
+    np.testing.assert_allclose(ace.causal_weights(s, a, 400 * a[:, 0] + 0.2 * rng.laplace(size=n), method), [2.0, 0.0],
+                               atol=1e-6)
+
+
 def test_directlingam_finds_the_order_the_sink_regression_assumes():
     """Test where the two methods part: with a state column caused by the reward (s_0 = r + small noise), the sink
     regression, which takes r to be caused by everything else, puts r's variation on s_0 and leaves the actions

@@ -157,6 +157,24 @@ def test_running_statistics_are_those_of_every_row_seen(script):
 
 
 @pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
+def test_normalize_standardises_with_the_statistics_and_clips_at_10(script):
+    """Test the network's input: (x - mean) / sqrt(var + 1e-8) per dimension, clipped to [-10, 10] (CleanRL's
+    NormalizeObservation with TransformObservation's clip), finite where a dimension never varied (var 0), float32;
+    and that the return statistics, scalar, are saved with the agent (its state_dict)."""
+    module, agent = ppo_agent(script)  # Pendulum: 3-dimensional observations
+    agent.obs_rms.mean.copy_(torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+    agent.obs_rms.var.copy_(torch.tensor([4.0, 0.25, 0.0], dtype=torch.float64))
+    x = np.array([[2.0, -2.5, 0.5], [30.0, -10.0, 0.5 + 1e-9], [-30.0, 4.0, 0.5 - 1e-2]], np.float32)
+    out = agent.normalize(x)
+    expected = ((x.astype(np.float64) - [1.0, -2.0, 0.5]) / np.sqrt(np.array([4.0, 0.25, 0.0]) + 1e-8)).clip(-10, 10)
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+    np.testing.assert_allclose(out.numpy(), expected, rtol=1e-6)
+    assert out[1, 0] == 10.0 and out[1, 1] == -10.0 and out[2, 0] == -10.0 and out[2, 2] == -10.0
+    assert out[0].tolist() == pytest.approx([0.5, -1.0, 0.0])
+    assert agent.state_dict()["return_rms.mean"].shape == () and "return_rms.var" in agent.state_dict()
+
+
+@pytest.mark.parametrize("script", ["ppo_continuous_action", "rpo_continuous_action"])
 def test_agent_is_cleanrls_with_its_initialisation(script):
     """Test CleanRL's PPO agent: critic and actor mean obs-64-64-out with tanh, orthogonal weights of gain sqrt 2, 1
     for the value head and 0.01 for the mean head, zero biases, a state-independent log std of zeros (1, |A|); the

@@ -361,6 +361,7 @@ def test_ace_update_functions_match_plain_update():
                                                 for p in net.parameters()])
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert ace.update_actor(actor, qf1, qf2, a_opt, alpha, weights, obs)[1] is None  # alpha fixed: no loss
 
 
 def rel_err(a, b):
