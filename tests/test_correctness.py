@@ -138,8 +138,11 @@ def test_checkpointer_removes_orphaned_temporary_files(tmp_path):
     process untouched: the check sends no signal) and others; remove_orphans returns what it removed."""
     run_dir = tmp_path / "runs" / "r"
     run_dir.mkdir(parents=True)
-    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    # the live process takes SIGHUP's default action (a run under nohup passes SIG_IGN down), then says it is ready
+    live = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGHUP, signal.SIG_DFL); "
+                             "print('ready', flush=True); time.sleep(120)"], stdout=subprocess.PIPE, text=True)
     try:
+        assert live.stdout.readline() == "ready\n"
         dead = _dead_pid()
         names = [f"checkpoint.pt.tmp{dead}", f"checkpoint.pt.sum.tmp{dead}", f"summary.json.tmp{dead}",
                  f"checkpoint.pt.tmp{live.pid}", "notes.tmp123", "checkpoint.pt", "checkpoint.pt.tmpx1"]
@@ -156,6 +159,7 @@ def test_checkpointer_removes_orphaned_temporary_files(tmp_path):
     finally:
         live.kill()
         live.wait()
+        live.stdout.close()
 
 
 def test_no_stray_files_tracked():
