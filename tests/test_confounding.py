@@ -142,7 +142,7 @@ def test_same_seed_same_noise(kind):
         (dict(std=-0.1), "std must be a finite number >= 0"),
         (dict(rho=1.0), r"\|rho\| < 1"),
         (dict(rho=-1.2), r"\|rho\| < 1"),
-        (dict(kind="gaussian"), "kind must be one of"),
+        (dict(kind="gaussian"), "kind must be one of none, iid, ar1, episodic, ma, replace, got 'gaussian'"),
         (dict(horizon=-1), "horizon H must be >= 0"),
         (dict(prob=1.5), r"prob \(alpha\) must lie in \[0, 1\]"),
         (dict(prob=-0.1), r"prob \(alpha\) must lie in \[0, 1\]"),
@@ -152,6 +152,12 @@ def test_bad_parameters_rejected(kw, match):
     """Test that every bad parameter raises a ValueError naming it."""
     with pytest.raises(ValueError, match=match):
         ConfoundedAction(RecordingEnv(), **kw)
+
+
+def test_boundary_parameters_accepted():
+    """Test that the edges of each range are allowed: std 0 (no noise), prob 0 and 1, horizon 0."""
+    for kw in (dict(std=0.0), dict(kind="replace", prob=1.0), dict(prob=0.0), dict(kind="ma", horizon=0)):
+        assert ConfoundedAction(RecordingEnv(), **kw).confounder == confounding.Confounder(**kw)
 
 
 def test_non_box_action_space_rejected():

@@ -81,6 +81,40 @@ def test_closed_forms_default_to_the_default_env_and_a_deterministic_policy():
         np.testing.assert_array_equal(f(*given), f(*given, **named, sigma_a=0.0), err_msg=f.__name__)
 
 
+def test_lq_env_defaults_spaces_refusals_and_dynamics():
+    """Test ConfoundedLQ-v0's own defaults (beta 1, sigma 0.5, rho 0.8, sigma_w 0, one dimension, actions in [-3, 3],
+    a moment window of 5000 steps) and float32 spaces and observations; that |rho| > 1, a negative sigma or sigma_w
+    (each alone) and beta 0 are refused; that an action beyond the bound is clipped before u is added; and, in two
+    dimensions with process noise, that the noise w and the confounder's innovation are independent N(0, 1) draws
+    per dimension, scaled by sigma_w and sigma sqrt(1 - rho^2)."""
+    env = ConfoundedLQEnv()
+    assert (env.beta, env.sigma, env.rho, env.sigma_w) == (1.0, 0.5, 0.8, 0.0) and env._moments.shape == (5000, 2)
+    assert env.observation_space == gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    assert env.action_space == gym.spaces.Box(-3.0, 3.0, (1,), np.float32)
+    for kw in (dict(rho=1.5), dict(rho=-2.0), dict(sigma=-0.1), dict(sigma_w=-0.1), dict(beta=0.0)):
+        with pytest.raises(ValueError, match="ConfoundedLQ"):
+            ConfoundedLQEnv(**kw)
+    obs, _ = env.reset(seed=0)
+    s0, u0 = env.s.copy(), env.u.copy()
+    obs, _, _, _, info = env.step(np.array([10.0], np.float32))
+    assert obs.dtype == np.float32 and obs.shape == (1,)
+    np.testing.assert_allclose(info["executed_action"], 3.0 + u0)
+    np.testing.assert_allclose(env.s, s0 + 3.0 + u0)
+
+    env = ConfoundedLQEnv(sigma_w=0.5, dim=2, rho=0.6)
+    assert env.observation_space.shape == env.action_space.shape == env.reset(seed=1)[0].shape == (2,)
+    w, eps = [], []
+    for _ in range(3000):
+        s, u = env.s.copy(), env.u.copy()
+        env.step(np.zeros(2, np.float32))
+        w.append((env.s - s - u) / 0.5)
+        eps.append((env.u - 0.6 * u) / (0.5 * np.sqrt(1 - 0.6**2)))
+    for draws in (np.array(w), np.array(eps)):
+        np.testing.assert_allclose(draws.mean(0), 0.0, atol=0.1)
+        np.testing.assert_allclose(draws.std(0), 1.0, rtol=0.1)
+        assert abs(np.corrcoef(draws.T)[0, 1]) < 0.1
+
+
 def test_policy_noise_lowers_the_slope_and_the_confounded_gain():
     """Test that the policy's own noise sigma_a adds (beta sigma_a)^2 / (1 - (1 - beta k)^2) to Var(s) and nothing
     to Cov(s, u), so the slope c falls by that ratio, and that k_obs is the fixed point k = 1/beta + c(k) with it."""
