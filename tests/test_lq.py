@@ -100,6 +100,13 @@ def test_lq_env_defaults_spaces_refusals_and_dynamics():
     assert obs.dtype == np.float32 and obs.shape == (1,)
     np.testing.assert_allclose(info["executed_action"], 3.0 + u0)
     np.testing.assert_allclose(env.s, s0 + 3.0 + u0)
+    ring = ConfoundedLQEnv(moment_window=4)  # the moments of the last 4 steps' (s_t, u_t)
+    ring.reset(seed=2)
+    seen = []
+    for _ in range(6):
+        seen.append((float(ring.s @ ring.u), float(ring.s @ ring.s)))
+        ring.step(np.zeros(1, np.float32))
+    np.testing.assert_allclose(ring.moments, np.sum(seen[-4:], 0))
 
     env = ConfoundedLQEnv(sigma_w=0.5, dim=2, rho=0.6)
     assert env.observation_space.shape == env.action_space.shape == env.reset(seed=1)[0].shape == (2,)
