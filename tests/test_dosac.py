@@ -189,15 +189,15 @@ def test_sample_past_draws_uniformly_from_rows_with_a_past():
     rb = dosac.ReplayBuffer(10, 1, 1, torch.device("cpu"), seed=0)
     for t in range(10):
         rb.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros(1),
-               np.array([[t]], np.float32), np.array([[-t]], np.float32), np.array([t % 2]))
+               np.array([[t]], np.float32), np.array([[-t]], np.float32), np.array([(t + 1) % 2]))
     z = rb.sample_past(4000).numpy()
     assert z.shape == (4000, 2) and np.array_equal(z[:, 1], -z[:, 0])
     rows, counts = np.unique(z[:, 0], return_counts=True)
-    assert rows.tolist() == [1, 3, 5, 7, 9]
+    assert rows.tolist() == [0, 2, 4, 6, 8]  # the first row among them
     np.testing.assert_allclose(counts / 4000, 0.2, atol=0.03)
     recon = dosac.Reconstructor(env_spaces(1, gym.spaces.Box(-1.0, 1.0, (1,))), hidden_dim=8)
     z = dosac.sample_z("buffer", recon, rb, torch.zeros(6, 1), 3)
-    assert z.shape == (3, 6, 2) and set(z[..., 0].flatten().tolist()) <= {1, 3, 5, 7, 9}
+    assert z.shape == (3, 6, 2) and set(z[..., 0].flatten().tolist()) <= {0, 2, 4, 6, 8}
     assert torch.equal(z[..., 1], -z[..., 0])
 
 
