@@ -242,8 +242,6 @@ def test_checkpointer_schedule_files_and_report(tmp_path, own_signal_handlers, c
     assert load() == (None, "")  # nothing to resume from
 
 
-
-
 def test_flag_added_since_the_checkpoint_agrees_at_its_default(tmp_path, own_signal_handlers, capsys):
     """Test that a checkpoint written before a script gained a flag resumes when the flag has its default (the old
     behaviour), and is refused when it has another value, or when a flag the checkpoint has is gone."""
