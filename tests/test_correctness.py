@@ -279,10 +279,9 @@ def test_actor_squashes_onto_an_asymmetric_box(algo):
                 action, _, mean = actor.get_action(x, torch.ones(2))
                 _, log_std = actor(x)
                 outputs[pre] = mean, log_std
-            elif algo == "sac":
-                outputs[pre] = actor.get_action(x)[2], None
-            elif algo == "dosac":
-                outputs[pre] = actor.get_action(x, torch.randn(4, module.z_dim(envs)))[2], None
+            elif algo in ("sac", "dosac"):  # DoSAC's actor also reads a pseudo-past z
+                z = (torch.randn(4, module.z_dim(envs)),) if algo == "dosac" else ()
+                outputs[pre] = actor.get_action(x, *z)[2], None
             else:
                 outputs[pre] = actor(x), None
     torch.testing.assert_close(outputs[0.0][0], torch.tensor([[1.0, 1.0]]).expand(4, 2))
