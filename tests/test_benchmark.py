@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 import slurm_cluster
 from benchmark import report as report_py
 from benchmark import speed as speed_py
-from conftest import ROOT
+from conftest import ROOT, run_script
 
 SWEEP = ["--algos", "sac", "td3", "--env-ids", "Pendulum-v1", "--seeds", "1", "2", "--workers", "2"]
 TINY_RUN = ["--", "--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--eval-frequency",
@@ -314,13 +315,24 @@ def test_updates_per_second_subtracts_the_short_run(capsys):
     assert "U too small to measure" in capsys.readouterr().err
 
 
-def test_speed_benchmark_measures_updates_per_second(tmp_path):
+def test_speed_benchmark_measures_updates_per_second(monkeypatch, capsys):
     """Test that benchmark/speed.py times U updates by the subtraction of two whole runs and prints a row per
-    contender and precision, with bf16 / fp32, and the cost of --critic-action iv."""
-    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "speed.py"), "--env-id", "Pendulum-v1", "--warmup",
-                          "300", "--updates", "300", "--repeats", "1", "--no-sb3", "--iv", "--only", "sac 256 fp32",
-                          "sac 256 bf16", "sac 256 fp32 iv"], capture_output=True, text=True, check=True,
-                         cwd=tmp_path).stdout
+    contender and precision, with bf16 / fp32, and the cost of --critic-action iv. Its main() runs here, each of its
+    command lines in a forked child (tests/forkrun.py) instead of a fresh interpreter: the same runs, without six
+    imports of torch; `wall` itself, the fresh process, is the subtraction test's above."""
+    def forked_wall(cmd):
+        assert cmd[0] == sys.executable
+        with tempfile.TemporaryDirectory() as cwd:
+            start = time.perf_counter()
+            run_script(cmd[1], *cmd[2:], cwd=cwd)
+            return time.perf_counter() - start
+
+    monkeypatch.setattr(speed_py, "wall", forked_wall)
+    monkeypatch.setattr(sys, "argv", ["speed.py", "--env-id", "Pendulum-v1", "--warmup", "300", "--updates", "300",
+                                      "--repeats", "1", "--no-sb3", "--iv", "--only", "sac 256 fp32", "sac 256 bf16",
+                                      "sac 256 fp32 iv"])
+    speed_py.main()
+    out = capsys.readouterr().out
     rows = {line.split("|")[1].strip(): line.split("|") for line in out.splitlines() if line.startswith("| sac")}
     assert set(rows) == {"sac 256 fp32", "sac 256 bf16", "sac 256 fp32 iv"}
     assert "SAC with --critic-action iv / SAC time per update, fp32: " in out

@@ -188,12 +188,13 @@ def test_clean_and_confounded_evaluations_start_from_the_same_states():
 def test_on_policy_time_limit_bootstraps_unless_told_not_to(script, toy_envs, workdir, monkeypatch):
     """Test, on PPO and RPO as a user runs them, that the value of a state whose every episode a time limit cuts
     after one step learns r / (1 - gamma) = 2 r (the script adds gamma V(s_T) to the last reward), and r with
-    --no-bootstrap-truncation (CleanRL's behaviour); r is the normalised reward, the same in both runs."""
+    --no-bootstrap-truncation (CleanRL's behaviour); r is the normalised reward, the same in both runs. Eight
+    rollouts reach a ratio of 2.014 (16 reached 2.0003, four 1.864), well inside the 15%."""
     monkeypatch.syspath_prepend(str(toy_envs))
     values = {}
     for flag in ("--bootstrap-truncation", "--no-bootstrap-truncation"):
         name = f"ppo_bootstrap_{flag}_{script}"
-        run_script(script, "--env-id", "toy_envs:Truncated-v0", "--confounder", "none", "--total-timesteps", "4096",
+        run_script(script, "--env-id", "toy_envs:Truncated-v0", "--confounder", "none", "--total-timesteps", "1024",
                    "--num-steps", "128", "--num-minibatches", "2", "--update-epochs", "4", "--learning-rate", "0.01",
                    "--gamma", "0.5", "--no-clip-vloss", "--eval-frequency", "0", "--eval-episodes", "1", flag,
                    "--save-model", "--run-name", name, cwd=workdir, path=[toy_envs])
