@@ -185,7 +185,8 @@ def test_sample_obs_draws_filled_rows_from_the_stream_given():
 def test_sample_past_draws_uniformly_from_rows_with_a_past():
     """Test that the real past z (z source buffer) is drawn uniformly over the rows that have one, each draw of the
     rejection sampler independent (half the rows are episode starts here), and that sample_z's buffer source gives
-    these rows, n per state, and never the reconstructor's draws."""
+    these rows, n per state, and never the reconstructor's draws; and the reconstructor's sources' draws on
+    states of more than one dimension, on the state itself or on the buffer's."""
     rb = dosac.ReplayBuffer(10, 1, 1, torch.device("cpu"), seed=0)
     for t in range(10):
         rb.add(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1), np.zeros(1),
@@ -199,6 +200,20 @@ def test_sample_past_draws_uniformly_from_rows_with_a_past():
     z = dosac.sample_z("buffer", recon, rb, torch.zeros(6, 1), 3)
     assert z.shape == (3, 6, 2) and set(z[..., 0].flatten().tolist()) <= {0, 2, 4, 6, 8}
     assert torch.equal(z[..., 1], -z[..., 0])
+    # the reconstructor's sources on 3-D states: n draws a state, each of z_dim = 3 + 1; recon_shuffled's states are
+    # the buffer's, drawn with the given generator
+    rb3 = dosac.ReplayBuffer(10, 3, 1, torch.device("cpu"), seed=0)
+    for t in range(10):
+        rb3.add(np.full((1, 3), t, np.float32), np.zeros((1, 3)), np.zeros((1, 1)), np.zeros(1), np.zeros(1),
+                np.zeros((1, 3)), np.zeros((1, 1)), np.ones(1))
+    recon3 = dosac.Reconstructor(env_spaces(3, gym.spaces.Box(-1.0, 1.0, (1,))), hidden_dim=8)
+    obs3 = torch.randn(6, 3)
+    for z_source in ("recon_self", "recon_shuffled"):
+        z = dosac.sample_z(z_source, recon3, rb3, obs3, 2, np.random.default_rng(5), torch.Generator().manual_seed(5))
+        states = obs3.expand(2, 6, 3) if z_source == "recon_self" else \
+            rb3.sample_obs(12, np.random.default_rng(5)).view(2, 6, 3)
+        assert z.shape == (2, 6, 4)
+        torch.testing.assert_close(z, recon3.sample(states, torch.Generator().manual_seed(5)))
 
 
 SMOKE = [

@@ -183,6 +183,14 @@ def test_reconstructor_update_lowers_its_nll_and_touches_nothing_else():
     other = past.clone()
     other[:8] += 100.0
     assert recon.nll(obs, other, mask.view(-1)).item() == pytest.approx(recon.nll(obs, past, mask.view(-1)).item())
+    # and it is the Gaussian NLL written out, the mean over the rows with a past: many, one, none (0, not nan)
+    with torch.no_grad():
+        mean, log_std = recon(obs)
+        per_row = (0.5 * ((past - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1)
+        for rows in (mask.view(-1), torch.eye(B)[3]):
+            nll = recon.nll(obs, past, rows).item()
+            assert nll == pytest.approx((per_row[rows == 1]).mean().item(), rel=1e-5)
+        assert recon.nll(obs, past, torch.zeros(B)).item() == 0.0
 
 
 @pytest.mark.parametrize("k", [0, 1, 4])
