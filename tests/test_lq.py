@@ -91,9 +91,14 @@ def test_lq_env_defaults_spaces_refusals_and_dynamics():
     assert (env.beta, env.sigma, env.rho, env.sigma_w) == (1.0, 0.5, 0.8, 0.0) and env._moments.shape == (5000, 2)
     assert env.observation_space == gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
     assert env.action_space == gym.spaces.Box(-3.0, 3.0, (1,), np.float32)
-    for kw in (dict(rho=1.5), dict(rho=-2.0), dict(sigma=-0.1), dict(sigma_w=-0.1), dict(beta=0.0)):
-        with pytest.raises(ValueError, match="ConfoundedLQ"):
+    for kw, message in ((dict(rho=1.5), "ConfoundedLQ rho must satisfy |rho| <= 1, got 1.5"),
+                        (dict(rho=-2.0), "ConfoundedLQ rho must satisfy |rho| <= 1, got -2.0"),
+                        (dict(sigma=-0.1), "ConfoundedLQ sigma and sigma_w must be >= 0, got -0.1, 0.0"),
+                        (dict(sigma_w=-0.1), "ConfoundedLQ sigma and sigma_w must be >= 0, got 0.5, -0.1"),
+                        (dict(beta=0.0), "ConfoundedLQ beta must be non-zero")):
+        with pytest.raises(ValueError) as refused:
             ConfoundedLQEnv(**kw)
+        assert str(refused.value) == message
     obs, _ = env.reset(seed=0)
     s0, u0 = env.s.copy(), env.u.copy()
     obs, _, _, _, info = env.step(np.array([10.0], np.float32))
