@@ -42,10 +42,10 @@ def _main(script, flags, cwd, env, out_path, err_path):
     except BaseException:
         traceback.print_exc()
         code = 1
-    # what the interpreter does at exit: wait for non-daemon threads, then the atexit functions
-    for thread in threading.enumerate():
-        if thread is not threading.current_thread() and not thread.daemon:
-            thread.join()
+    # what the interpreter does at exit (and multiprocessing's own children): threading._shutdown() runs the
+    # threading atexit hooks, which tell concurrent.futures' pool threads to end (a --compile run leaves some idle,
+    # in a pool a torch module keeps alive: joining them without it waited forever), and joins the non-daemon threads; then the atexit functions
+    threading._shutdown()
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()

@@ -234,3 +234,19 @@ def test_a_forked_run_is_a_fresh_interpreters_run(workdir, tmp_path, monkeypatch
         results[mode] = summary["train"], summary["eval"]["clean"], summary["eval"]["sweep"], bad.returncode, bad.stderr
     assert results["0"] == results["1"]
     assert results["0"][3] == 2 and results["0"][4].startswith("error: --confounder: confounder std must be")
+
+
+def test_a_forked_run_exits_as_an_interpreter_does(tmp_path, monkeypatch):
+    """Test that a forked run ends as `python script` ends: its non-daemon threads are joined (their work is done
+    before the exit), and the idle workers of a concurrent.futures pool that a module keeps alive are told to end
+    first, as the interpreter's threading shutdown does (a --compile run hung at its exit here, two pool workers idle
+    on one queue: most likely the pool torch 2.13 keeps in torch.utils._functools)."""
+    script = tmp_path / "pooled.py"
+    script.write_text("import sys, threading, time\nfrom concurrent.futures import ThreadPoolExecutor\n"
+                      "sys.pool = ThreadPoolExecutor(2)\nprint(sys.pool.submit(sum, [1, 2]).result())\n"
+                      "threading.Thread(target=lambda: (time.sleep(0.5), open('joined', 'w').close())).start()\n")
+    for mode in ("0", "1"):
+        monkeypatch.setenv("DOSAC_TEST_SUBPROCESS", mode)
+        proc = run_script(str(script), cwd=tmp_path, timeout=60)
+        assert proc.stdout == "3\n" and (tmp_path / "joined").is_file(), (mode, proc.stderr)
+        (tmp_path / "joined").unlink()
