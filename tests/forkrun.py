@@ -44,7 +44,8 @@ def _main(script, flags, cwd, env, out_path, err_path):
         code = 1
     # what the interpreter does at exit (and multiprocessing's own children): threading._shutdown() runs the
     # threading atexit hooks, which tell concurrent.futures' pool threads to end (a --compile run leaves some idle,
-    # in a pool a torch module keeps alive: joining them without it waited forever), and joins the non-daemon threads; then the atexit functions
+    # in a pool a torch module keeps alive: joining them without it waited forever), and joins the non-daemon
+    # threads; then the atexit functions
     threading._shutdown()
     atexit._run_exitfuncs()
     sys.stdout.flush()
