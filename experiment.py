@@ -57,7 +57,8 @@ class PrecisionArgs:
     precision: str = "fp32"
     """fp32, or bf16: the networks' hidden layers in bf16 under autocast in the updates (fp32 master weights,
     optimizer state, targets, output layers, losses, log-densities and alpha; action selection and evaluation fp32).
-    Pays where bf16 matrix units exist (this CPU's AMX; CUDA from Ampere on): docs/speed.md"""
+    Pays where bf16 matrix units exist (AMX or AVX-512 on the CPU; CUDA from Ampere on); a CPU run without them
+    warns at the start, since torch then multiplies bf16 tens of times slower than fp32: docs/speed.md"""
 
 
 @dataclasses.dataclass
@@ -177,6 +178,27 @@ def check_args(args, choices: dict | None = None, minimum: dict | None = None,
         _check_args(args)
     except (UsageError, ValueError) as e:
         fail(str(e))
+    warning = slow_bf16_warning(args)
+    if warning:
+        print(warning, file=sys.stderr)
+
+
+def slow_bf16_warning(args) -> str | None:
+    """The warning for ``--precision bf16`` on a CPU run where torch has no fast bf16 matmul (neither AVX-512 nor
+    AMX: ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, torch's own test before it hands bf16 to oneDNN): bf16
+    matmuls then run in a generic kernel, about 50x slower than fp32 on the AMD EPYC of docs/speed.md. None for fp32,
+    a CUDA run, or a torch that cannot say."""
+    import torch
+
+    if getattr(args, "precision", "fp32") != "bf16" or (getattr(args, "cuda", False) and torch.cuda.is_available()):
+        return None
+    try:
+        fast = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    except (AttributeError, RuntimeError):
+        return None
+    return None if fast else ("warning: --precision bf16 on a CPU without bf16 matmul support (no AVX-512 or AMX): "
+                              "torch multiplies bf16 in a generic kernel here, tens of times slower than fp32; "
+                              "use --precision fp32")
 
 
 def prepare_rendering(args) -> None:

@@ -182,3 +182,26 @@ def test_track_offline_writes_a_wandb_run(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].rglob("*.wandb"))
+
+
+def test_bf16_on_a_cpu_without_bf16_matmuls_warns(monkeypatch, capsys):
+    """Test that --precision bf16 warns, one line on stderr and the run goes on, where torch has no fast bf16 matmul
+    on the CPU (as on the AMD EPYC of docs/speed.md), also for --cuda without a GPU and --no-cuda beside one; and says nothing for fp32, on a
+    CPU with one, or on a CUDA run."""
+    import torch
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # check_args picks a GL backend: keep this process's as it was
+    args = importlib.import_module("sac_continuous_action").Args(env_id="Pendulum-v1", precision="bf16", cuda=False)
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    experiment.check_args(args)
+    err = capsys.readouterr().err
+    assert err.startswith("warning: --precision bf16 on a CPU without bf16 matmul support") and err.count("\n") == 1
+    assert experiment.slow_bf16_warning(dataclasses.replace(args, cuda=True)) == err.strip()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # --no-cuda beside a GPU runs on the CPU
+    assert experiment.slow_bf16_warning(args) == err.strip()
+    for changes, supported, gpu in ((dict(precision="fp32"), False, False), ({}, True, False),
+                                    (dict(cuda=True), False, True)):
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda supported=supported: supported)
+        monkeypatch.setattr(torch.cuda, "is_available", lambda gpu=gpu: gpu)
+        assert experiment.slow_bf16_warning(dataclasses.replace(args, **changes)) is None, changes
