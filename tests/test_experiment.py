@@ -186,8 +186,8 @@ def test_track_offline_writes_a_wandb_run(tmp_path):
 
 def test_bf16_on_a_cpu_without_bf16_matmuls_warns(monkeypatch, capsys):
     """Test that --precision bf16 warns, one line on stderr and the run goes on, where torch has no fast bf16 matmul
-    on the CPU (as on the AMD EPYC of docs/speed.md), also for --cuda without a GPU and --no-cuda beside one; and says nothing for fp32, on a
-    CPU with one, or on a CUDA run."""
+    on the CPU (as on the AMD EPYC of docs/speed.md), also for --cuda without a GPU and --no-cuda beside one; and
+    says nothing for fp32, on a CPU with one, or on a CUDA run."""
     import torch
 
     monkeypatch.setenv("MUJOCO_GL", "egl")  # check_args picks a GL backend: keep this process's as it was
