@@ -317,23 +317,29 @@ def improvement_markdown(table_cells, baseline="sac", reps=REPS):
 MEMORY_CONFOUNDERS = ("ar1", "episodic")  # the mujoco-map's cells are named {confounder}_{method}
 
 
-def did(sac_mem, oracle_mem, sac_iid, oracle_iid, reps=REPS, seed=0):
+def did(sac_mem, oracle_mem, sac_iid, oracle_iid):
     """The effect of confounding as a difference-in-differences: (oracle - SAC) under a confounder with memory minus
-    (oracle - SAC) under iid noise of the same std, each a difference of seed means; its 95% percentile interval
-    from arch's IndependentSamplesBootstrap (the four cells' seeds resampled independently: runs of different
-    methods share a seed but not a trajectory), and the smallest effect the runs could detect, (1.96 + 0.84) times
-    the bootstrap standard error (two-sided 5% test at 80% power)."""
-    from arch.bootstrap import IndependentSamplesBootstrap
-
-    def stat(a, b, c, d):
-        return np.array([(b.mean() - a.mean()) - (d.mean() - c.mean())])
+    (oracle - SAC) under iid noise of the same std, each a difference of seed means. Its 95% interval is Welch's t
+    interval for this contrast of four independent means (standard error sqrt(sum s_i^2 / n_i), degrees of freedom
+    by Welch-Satterthwaite; runs of different methods share a seed but not a trajectory, so the cells are
+    independent), and the smallest effect the runs could detect is (t_0.975 + t_0.80) standard errors (two-sided 5%
+    test at 80% power). At 2-5 seeds a cell a percentile bootstrap is too narrow: on normal data with no effect (200
+    simulated sets each) its 95% interval held the true effect 78% of the time at 2 seeds a cell, 85% at 3 and 90% at
+    5, Welch's 98%, 96% and 96%. Returns (effect, lo, hi, detectable); a cell with fewer
+    than 2 seeds has no variance, so no interval (nan)."""
+    from scipy import stats
 
     arrays = [np.asarray(x, dtype=float) for x in (sac_mem, oracle_mem, sac_iid, oracle_iid)]
-    boot = IndependentSamplesBootstrap(*arrays, seed=np.random.default_rng(seed))
-    lo, hi = boot.conf_int(stat, reps=reps, method="percentile")[:, 0]
-    boot.reset()
-    se = float(np.sqrt(boot.cov(stat, reps=reps)[0, 0]))
-    return float(stat(*arrays)[0]), float(lo), float(hi), (1.96 + 0.84) * se
+    d = float((arrays[1].mean() - arrays[0].mean()) - (arrays[3].mean() - arrays[2].mean()))
+    if min(len(x) for x in arrays) < 2:
+        return d, float("nan"), float("nan"), float("nan")
+    v = np.array([x.var(ddof=1) / len(x) for x in arrays])  # each mean's squared standard error
+    se = float(np.sqrt(v.sum()))
+    if se == 0.0:  # every run of every cell equal: the effect is known exactly
+        return d, d, d, 0.0
+    df = v.sum() ** 2 / sum(vi**2 / (len(x) - 1) for vi, x in zip(v, arrays))
+    half = float(stats.t.ppf(0.975, df)) * se
+    return d, d - half, d + half, float(stats.t.ppf(0.975, df) + stats.t.ppf(0.80, df)) * se
 
 
 def map_markdown(table_cells, reps=REPS):
@@ -362,7 +368,7 @@ def map_markdown(table_cells, reps=REPS):
                 continue
             for n in ("clean", "confounded"):
                 d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], get("iid_sac")[n]["scores"],
-                                     get("iid_oracle")[n]["scores"], reps)
+                                     get("iid_oracle")[n]["scores"])
                 gap = oracle[n]["mean"] - sac[n]["mean"]
                 gap_iid = get("iid_oracle")[n]["mean"] - get("iid_sac")[n]["mean"]
                 verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
@@ -375,9 +381,10 @@ def map_markdown(table_cells, reps=REPS):
             lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
                       "gap = oracle (SAC with --critic-action executed) minus SAC, each the mean over seeds of its runs' "
                       "mean evaluation return; the effect = the gap under the memory confounder minus the gap under iid "
-                      "noise of the same std (what learning on the executed action gives anyway). 95% percentile "
-                      "bootstrap interval over the four cells' seeds, resampled independently; detectable: the "
-                      "smallest effect these seeds would detect (2.8 bootstrap standard errors: 5% test, 80% power).", "",
+                      "noise of the same std (what learning on the executed action gives anyway). 95% Welch t interval "
+                      "over the four cells' seeds (independent cells, Welch-Satterthwaite degrees of freedom); "
+                      "detectable: the smallest effect these seeds would detect ((t_0.975 + t_0.80) standard errors: "
+                      "5% test, 80% power).", "",
                       "| confounder | evaluation | seeds (SAC/oracle) | gap | gap under iid | effect [95% CI] | detectable "
                       "| |", "|---|---|---|---|---|---|---|---|", *pairs, ""]
         if rows:

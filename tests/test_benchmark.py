@@ -429,18 +429,28 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
 
 def test_difference_in_differences_and_its_table(tmp_path):
     """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
-    holds it and excludes 0 for a clear effect only, that the detectable effect is 2.8 bootstrap standard errors
-    (near 2.8 times the analytic one), and that the table names each verdict and compares a history cell with its
-    confounder's SAC and oracle, also without the iid cells (then with no effect)."""
+    is Welch's (centred on it, half-width t_0.975 standard errors at the Welch-Satterthwaite degrees of freedom),
+    excludes 0 for a clear effect only and holds the true effect about 95% of the time even at 2 seeds a cell
+    (where a percentile bootstrap holds it about 78% of the time), that the detectable effect is (t_0.975 + t_0.80)
+    standard errors, and that the table names each verdict and compares a history cell with its confounder's SAC
+    and oracle, also without the iid cells (then with no effect)."""
+    from scipy import stats
+
     rng = np.random.default_rng(0)
     sac_m, oracle_m, sac_i, oracle_i = (rng.normal(mu, 1.0, 8) for mu in (0.0, 3.0, 0.0, 0.5))
     d, lo, hi, mde = report_py.did(sac_m, oracle_m, sac_i, oracle_i)
     expected = (oracle_m.mean() - sac_m.mean()) - (oracle_i.mean() - sac_i.mean())
     assert d == pytest.approx(expected) and lo < d < hi and lo > 0
-    analytic = np.sqrt(sum(x.var(ddof=0) / len(x) for x in (sac_m, oracle_m, sac_i, oracle_i)))
-    assert mde == pytest.approx(2.8 * analytic, rel=0.15)
+    v = np.array([x.var(ddof=1) / 8 for x in (sac_m, oracle_m, sac_i, oracle_i)])
+    df = v.sum() ** 2 / (v**2 / 7).sum()
+    assert hi - d == pytest.approx(d - lo) and hi - d == pytest.approx(stats.t.ppf(0.975, df) * np.sqrt(v.sum()))
+    assert mde == pytest.approx((stats.t.ppf(0.975, df) + stats.t.ppf(0.8, df)) * np.sqrt(v.sum()))
     _, lo0, hi0, _ = report_py.did(sac_m, sac_m + 0.5, sac_i, sac_i + 0.5)
     assert lo0 <= 0 <= hi0
+    held = [lo <= 1.0 <= hi for lo, hi in (report_py.did(*rng.normal([0, 1, 0, 0], 1.0, (2, 4)).T)[1:3]
+                                           for _ in range(400))]
+    assert 0.93 <= np.mean(held) <= 1.0  # the true effect is 1.0; 2 seeds a cell
+    assert np.isnan(report_py.did([1.0], [2.0, 3.0], [0.0, 1.0], [1.0, 2.0])[1])  # one seed: no interval
 
     def cell(scores):
         return {"seeds": list(range(len(scores))),
