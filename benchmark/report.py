@@ -322,11 +322,11 @@ def did(sac_mem, oracle_mem, sac_iid, oracle_iid):
     (oracle - SAC) under iid noise of the same std, each a difference of seed means. Its 95% interval is Welch's t
     interval for this contrast of four independent means (standard error sqrt(sum s_i^2 / n_i), degrees of freedom
     by Welch-Satterthwaite: Satterthwaite 1946, Welch 1947; runs of different methods share a seed but not a
-    trajectory, so the cells are independent), and the smallest effect the runs could detect is (t_0.975 + t_0.80) standard errors (two-sided 5%
-    test at 80% power). At 2-5 seeds a cell a percentile bootstrap is too narrow: on normal data with no effect (200
-    simulated sets each) its 95% interval held the true effect 78% of the time at 2 seeds a cell, 85% at 3 and 90% at
-    5, Welch's 98%, 96% and 96%. Returns (effect, lo, hi, detectable); a cell with fewer
-    than 2 seeds has no variance, so no interval (nan)."""
+    trajectory, so the cells are independent), and the smallest effect the runs could detect is (t_0.975 + t_0.80)
+    standard errors (two-sided 5% test at 80% power). At 2-5 seeds a cell a percentile bootstrap is too narrow: on
+    normal data with no effect (200 simulated sets each) its 95% interval held the true effect 78% of the time at 2
+    seeds a cell, 85% at 3 and 90% at 5, Welch's 98%, 96% and 96%. Returns (effect, lo, hi, detectable); a cell with
+    fewer than 2 seeds has no variance, so no interval (nan)."""
     from scipy import stats
 
     arrays = [np.asarray(x, dtype=float) for x in (sac_mem, oracle_mem, sac_iid, oracle_iid)]
