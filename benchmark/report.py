@@ -374,7 +374,7 @@ def map_markdown(table_cells, reps=REPS):
                 verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
                 seeds = f"{len(sac['seeds'])}/{len(oracle['seeds'])}"
                 interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
-                if min(len(x["seeds"]) for x in (sac, oracle, get("iid_sac"), get("iid_oracle"))) < 2:
+                if np.isnan(lo):  # did() gives no interval where a cell has one seed
                     interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
                 pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |")
         if pairs:
