@@ -371,11 +371,12 @@ def map_markdown(table_cells, reps=REPS):
                                      get("iid_oracle")[n]["scores"])
                 gap = oracle[n]["mean"] - sac[n]["mean"]
                 gap_iid = get("iid_oracle")[n]["mean"] - get("iid_sac")[n]["mean"]
-                verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
                 seeds = f"{len(sac['seeds'])}/{len(oracle['seeds'])}"
-                interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
                 if np.isnan(lo):  # did() gives no interval where a cell has one seed
                     interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
+                else:
+                    interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
+                    verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
                 pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |")
         if pairs:
             lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",

@@ -468,6 +468,9 @@ def test_difference_in_differences_and_its_table(tmp_path):
                                                     reps=200))
     assert "difference-in-differences" not in without_iid  # no control, no effect; the history row stays
     assert next(line for line in without_iid.splitlines() if line.startswith("| episodic_sac_h4 |")) == h4
+    one_seed = "\n".join(report_py.map_markdown({**cells, ("iid_sac", "Reacher-v4"): cell(sac_i[:1])}, reps=200))
+    row = next(line for line in one_seed.splitlines() if line.startswith("| episodic | clean |"))
+    assert row.endswith("(no interval) | n/a | a cell with one seed: a pilot, not resolved |")
 
     assert report_py.split_label("episodic_sac_h4") == ("episodic", "sac_h4")
     assert report_py.split_label("rho0.8_g0.9_dosac_buffer") == ("rho0.8_g0.9", "dosac_buffer")
