@@ -590,11 +590,11 @@ def cell_plots(table_cells, out):
 
 
 def map_plot(table_cells, out):
-    """map_returns.png for the mujoco-map cells: per env and confounder a panel, each method's final return, clean
-    (filled) and under the noise (open), mean +- standard error over seeds."""
+    """map_returns.png for the mujoco-map cells: a row of panels per env, a column per confounder (iid first, the
+    control), each method's final return, clean (filled) and under the noise (open), mean +- standard error over
+    seeds."""
     kinds = ("iid", *MEMORY_CONFOUNDERS)  # the control first
-    panels = sorted({(e, split_label(m)[0]) for m, e in table_cells if split_label(m)[0] in kinds},
-                    key=lambda p: (p[0], kinds.index(p[1])))
+    panels = {(e, split_label(m)[0]) for m, e in table_cells if split_label(m)[0] in kinds}
     if not panels:
         return []
     import matplotlib
@@ -602,24 +602,34 @@ def map_plot(table_cells, out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    # one row per method in every panel (a shared axis, its names once, on the left)
+    envs = sorted({e for e, _ in panels})
+    columns = [k for k in kinds if any(st == k for _, st in panels)]
+    # one row per method in every panel (a shared axis, its names once per row of panels, on the left)
     names = in_panel_order({m for m, e in table_cells if (e, split_label(m)[0]) in panels})
     rows = list(dict.fromkeys(display(m) for m in names))
-    fig, axes = plt.subplots(1, len(panels), figsize=(1.6 + 3.0 * len(panels), 0.9 + 0.38 * len(rows)),
+    fig, axes = plt.subplots(len(envs), len(columns), figsize=(1.6 + 3.4 * len(columns),
+                                                               (1.0 + 0.38 * len(rows)) * len(envs)),
                              sharey=True, squeeze=False)
     colors = palette([m for m, _ in table_cells])
-    for ax, (e, st) in zip(axes[0], panels):
-        for m in [m for m in names if (m, e) in table_cells and split_label(m)[0] == st]:
-            c, y = table_cells[(m, e)], rows.index(display(m))
-            for name, face in (("clean", colors[m]), ("confounded", "white")):
-                se = c[name]["se"] if np.isfinite(c[name]["se"]) else 0.0
-                ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=colors[m], mfc=face, capsize=3)
-            ax.annotate(f"n={len(c['seeds'])}", (c["clean"]["mean"], y), textcoords="offset points", xytext=(0, 5),
-                        ha="center", fontsize=7, color="0.35")
-        ax.set_title(f"{e}, trained under {st}", fontsize=9)
-        ax.set_xlabel("return: filled clean, open noisy", fontsize=8)
-        ax.grid(axis="x", alpha=0.3)
-    axes[0][0].set_yticks(range(len(rows)), rows, fontsize=8)
+    for i, e in enumerate(envs):
+        for j, st in enumerate(columns):
+            ax = axes[i][j]
+            if (e, st) not in panels:
+                ax.set_axis_off()
+                continue
+            for m in [m for m in names if (m, e) in table_cells and split_label(m)[0] == st]:
+                c, y = table_cells[(m, e)], rows.index(display(m))
+                for name, face in (("clean", colors[m]), ("confounded", "white")):
+                    se = c[name]["se"] if np.isfinite(c[name]["se"]) else 0.0
+                    ax.errorbar([c[name]["mean"]], [y], xerr=[se], fmt="o", color=colors[m], mfc=face, capsize=3)
+                ax.annotate(f"n={len(c['seeds'])}", (c["clean"]["mean"], y), textcoords="offset points",
+                            xytext=(0, 5), ha="center", fontsize=7, color="0.35")
+            ax.set_title(f"{e}, trained under {st}", fontsize=9)
+            ax.set_xlabel("return: filled clean, open noisy", fontsize=8)
+            ax.grid(axis="x", alpha=0.3)
+        first = next(ax for ax, st in zip(axes[i], columns) if (e, st) in panels)  # the row's names on its first panel
+        first.set_yticks(range(len(rows)), rows, fontsize=8)
+        first.tick_params(labelleft=True)
     axes[0][0].set_ylim(len(rows) - 0.5, -0.5)
     fig.tight_layout()
     fig.savefig(out / "map_returns.png", dpi=110)

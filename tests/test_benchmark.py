@@ -477,3 +477,10 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert report_py.split_label("sac_paper_hp") == (None, "sac_paper_hp")
     assert report_py.method_color("iid_oracle") == report_py.method_color("rho0.5_g0_sac_qexec")  # one colour
     assert report_py.map_plot(cells, tmp_path) == ["map_returns.png"] and (tmp_path / "map_returns.png").is_file()
+    import matplotlib.pyplot as plt  # after map_plot chose the Agg backend
+
+    one_env = plt.imread(tmp_path / "map_returns.png").shape
+    (tmp_path / "two").mkdir()  # a row of panels per env, also for an env without the iid control
+    report_py.map_plot({**cells, ("episodic_sac", "Hopper-v4"): cell(sac_m)}, tmp_path / "two")
+    two_envs = plt.imread(tmp_path / "two" / "map_returns.png").shape
+    assert two_envs[0] > 1.8 * one_env[0] and two_envs[1] == one_env[1]
