@@ -612,8 +612,7 @@ def map_plot(table_cells, out):
                              sharey=True, squeeze=False)
     colors = palette([m for m, _ in table_cells])
     for i, e in enumerate(envs):
-        for j, st in enumerate(columns):
-            ax = axes[i][j]
+        for ax, st in zip(axes[i], columns):
             if (e, st) not in panels:
                 ax.set_axis_off()
                 continue
