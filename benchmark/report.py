@@ -41,15 +41,18 @@ def method_name(summary):
     return summary["args"]["exp_name"].removesuffix("_continuous_action")
 
 
-def load_runs(*folders):
-    """The finished runs (summary.json with an eval) under the folders; a run found again (the same method, env and
-    seed: a kept copy of one still in runs/) is taken from the first folder that has it."""
+def load_runs(*folders, seeds=None):
+    """The finished runs (summary.json with an eval) under the folders, of the given seeds only where seeds is given;
+    a run found again (the same method, env and seed: a kept copy of one still in runs/) is taken from the first
+    folder that has it."""
     runs, seen = [], set()
     for folder in folders:
         for path in sorted(Path(folder).rglob("summary.json")):
             summary = json.loads(path.read_text())
             run = {"dir": path.parent, "method": method_name(summary), "env": summary["args"]["env_id"],
                    "seed": summary["args"]["seed"], "summary": summary}
+            if seeds is not None and run["seed"] not in seeds:
+                continue
             if "eval" in summary and (key := (run["method"], run["env"], run["seed"])) not in seen:
                 seen.add(key)
                 runs.append(run)
@@ -709,6 +712,8 @@ def main(argv=None):
                    "top of the report (repeatable)")
     p.add_argument("--baseline", action="append", default=[], help="a method that the others' probability of "
                    "improvement is computed against (repeatable; default sac)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="report only the runs of these seeds (a "
+                   "replication's fresh seeds apart from the ones whose result prompted it)")
     p.add_argument("--reps", type=int, default=REPS, help=f"bootstrap resamples of every interval (default {REPS})")
     args = p.parse_args(argv)
     if args.reps < 1:
@@ -724,9 +729,10 @@ def main(argv=None):
         return 0
     if not args.runs:
         p.error("give the run folders, or --replot OUT")
-    runs = load_runs(*args.runs)
+    runs = load_runs(*args.runs, seeds=args.seeds)
     if not runs:
-        print(f"error: no finished run (summary.json with eval) under {' '.join(args.runs)}", file=sys.stderr)
+        of_seeds = f" of seeds {' '.join(map(str, args.seeds))}" if args.seeds else ""
+        print(f"error: no finished run (summary.json with eval){of_seeds} under {' '.join(args.runs)}", file=sys.stderr)
         return 2
     out = Path(args.out or Path(args.runs[0]) / "report")
     out.mkdir(parents=True, exist_ok=True)

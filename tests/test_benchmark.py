@@ -159,6 +159,22 @@ def test_report_passes_reps_to_every_interval(tiny_sweep, tmp_path, monkeypatch,
     assert err == ["error: --reps must be a positive number of bootstrap resamples, got 0"]
 
 
+def test_report_seeds_keeps_only_those_seeds_runs(tiny_sweep, tmp_path, capsys):
+    """Test that --seeds reports the runs of the seeds named and no other (each cell's scores are that seed's), and
+    that seeds with no run are refused with one line."""
+    cwd = tiny_sweep[0]
+    run_report("runs/tiny", "--out", str(tmp_path), "--no-plots", "--seeds", "2", cwd=cwd)
+    cells = json.loads((tmp_path / "report.json").read_text())
+    runs = summaries(cwd, "tiny")
+    assert set(cells) == {"sac|Pendulum-v1", "td3|Pendulum-v1"}
+    for key, cell in cells.items():
+        assert cell["seeds"] == [2]
+        assert cell["clean"]["scores"] == [runs[f"Pendulum-v1__{key.split('|')[0]}__2"]["eval"]["clean"]["mean"]]
+    assert report_py.main([str(cwd / "runs/tiny"), "--out", str(tmp_path), "--seeds", "3", "4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: no finished run (summary.json with eval) of seeds 3 4 under {cwd / 'runs/tiny'}"]
+
+
 def test_cells_with_one_seed_are_marked(tiny_sweep, tmp_path):
     """Test that a cell resting on fewer than 2 seeds is marked * and has no standard error."""
     shutil.copytree(tiny_sweep[0] / "runs" / "tiny" / "Pendulum-v1__sac__1", tmp_path / "one" / "run")
