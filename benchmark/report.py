@@ -6,7 +6,9 @@ under RUNS and writes report.md, report.json and PNG plots.
 
 The second form adds the runs kept by an earlier report (--keep-runs copies what the report reads of each run, a few
 hundred kB, into OUT/runs), so that a sweep spread over several machines or sessions, each with an empty runs/, is
-reported whole; `cp -r results/equal_hp/runs/. runs/` also lets the sweep skip them.
+reported whole; `cp -r results/equal_hp/runs/. runs/` also lets the sweep skip them. Where an earlier sweep's runs
+were not kept, `--scores-from OLD/report.json` pools its per-seed scores into the tables (not the figures), and the
+seeds table says which seeds came from where.
 
 Tables: method x env, mean +- standard error over seeds of each run's mean evaluation return, clean and confounded
 (paper Tables 1-2 or the appendix tables, by how the runs were trained); the interquartile mean over seeds with a
@@ -57,6 +59,30 @@ def load_runs(*folders, seeds=None):
                 seen.add(key)
                 runs.append(run)
     return runs
+
+
+def scores_from(reports, have, seeds=None):
+    """Stand-ins for runs that were not kept: each seed of each cell of earlier reports' report.json that no run
+    has (have: the runs' (method, env, seed)), as a run whose summary holds that seed's clean and confounded scores
+    only, marked with the report it came from, so that cells() pools it with the runs; of the given seeds only
+    where seeds is given. A cell of several budgets or training confounders cannot say which seed had which and is
+    refused (ValueError)."""
+    out, have = [], set(have)
+    for path in reports:
+        for key, cell in json.loads(Path(path).read_text()).items():
+            method, env = key.split("|")
+            if len(cell["steps"]) != 1 or len(cell["train_confounder"]) != 1:
+                raise ValueError(f"{path}: cell {key} mixes budgets or training confounders, so its seeds' scores "
+                                 "cannot be told apart")
+            for i, seed in enumerate(cell["seeds"]):
+                if (method, env, seed) in have or (seeds is not None and seed not in seeds):
+                    continue
+                have.add((method, env, seed))
+                ev = {name: {"mean": cell[name]["scores"][i]} for name in ("clean", "confounded")}
+                ev["train_confounder"] = json.loads(cell["train_confounder"][0])
+                out.append({"dir": None, "method": method, "env": env, "seed": seed, "from_report": str(path),
+                            "summary": {"global_step": cell["steps"][0], "eval": ev}})
+    return out
 
 
 def keep_runs(runs, dest):
@@ -186,6 +212,8 @@ def cells(runs, reps=REPS):
         cell = {"seeds": [r["seed"] for r in group], "steps": sorted({r["summary"]["global_step"] for r in group}),
                 "train_confounder": sorted({json.dumps(r["summary"]["eval"].get("train_confounder", {}))
                                             for r in group})}
+        if prior := {str(r["seed"]): r["from_report"] for r in group if "from_report" in r}:
+            cell["scores_from"] = prior  # seed -> the earlier report.json its scores came from (no run kept)
         for name in ("clean", "confounded"):
             scores = [r["summary"]["eval"][name]["mean"] for r in group]
             mean, se = mean_se(scores)
@@ -439,7 +467,11 @@ def markdown(table_cells, folder, commands=(), baselines=("sac",), reps=REPS):
               "|---|---|---|---|---|"]
     for (m, e), c in table_cells.items():
         trained = "; ".join(_describe(json.loads(t)) for t in c["train_confounder"])
-        lines.append(f"| {m} | {e} | {' '.join(map(str, c['seeds']))} | {fmt_steps(c['steps'])} | {trained} |")
+        seeds = " ".join(map(str, c["seeds"]))
+        for path in sorted(set(c.get("scores_from", {}).values())):
+            named = " ".join(k for k, v in c["scores_from"].items() if v == path)
+            seeds += f" ({named}: scores from {path}, runs not kept)"
+        lines.append(f"| {m} | {e} | {seeds} | {fmt_steps(c['steps'])} | {trained} |")
     return "\n".join(lines) + "\n"
 
 
@@ -714,6 +746,9 @@ def main(argv=None):
                    "improvement is computed against (repeatable; default sac)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="report only the runs of these seeds (a "
                    "replication's fresh seeds apart from the ones whose result prompted it)")
+    p.add_argument("--scores-from", nargs="+", default=[], metavar="REPORT_JSON", help="pool the per-seed scores "
+                   "of these earlier report.json files for the seeds no run has (their runs were not kept); the "
+                   "figures draw the runs only")
     p.add_argument("--reps", type=int, default=REPS, help=f"bootstrap resamples of every interval (default {REPS})")
     args = p.parse_args(argv)
     if args.reps < 1:
@@ -734,16 +769,22 @@ def main(argv=None):
         of_seeds = f" of seeds {' '.join(map(str, args.seeds))}" if args.seeds else ""
         print(f"error: no finished run (summary.json with eval){of_seeds} under {' '.join(args.runs)}", file=sys.stderr)
         return 2
+    try:
+        prior = scores_from(args.scores_from, {(r["method"], r["env"], r["seed"]) for r in runs}, args.seeds)
+    except (OSError, ValueError, KeyError, AttributeError) as e:  # missing, unreadable, not a report, a mixed cell
+        print(f"error: --scores-from: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out or Path(args.runs[0]) / "report")
     out.mkdir(parents=True, exist_ok=True)
-    table_cells = cells(runs, args.reps)
+    table_cells = cells(runs + prior, args.reps)
     (out / "report.md").write_text(markdown(table_cells, " ".join(args.runs), args.command, args.baseline or ["sac"],
                                             args.reps))
     (out / "report.json").write_text(json.dumps({f"{m}|{e}": c for (m, e), c in table_cells.items()}, indent=2))
     written = [] if args.no_plots else plots(runs, out) + cell_plots(table_cells, out) + map_plot(table_cells, out)
     if args.keep_runs:
         keep_runs(runs, out / "runs")
-    print(f"{len(runs)} runs, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")
+    pooled = f" and {len(prior)} earlier seeds' scores" if prior else ""
+    print(f"{len(runs)} runs{pooled}, {len(table_cells)} cells -> {out}/report.md {' '.join(written)}")
     return 0
 
 

@@ -175,6 +175,40 @@ def test_report_seeds_keeps_only_those_seeds_runs(tiny_sweep, tmp_path, capsys):
     assert err == [f"error: no finished run (summary.json with eval) of seeds 3 4 under {cwd / 'runs/tiny'}"]
 
 
+def test_report_scores_from_pools_an_earlier_reports_seeds(tiny_sweep, tmp_path, capsys):
+    """Test that --scores-from adds the seeds no run has from an earlier report.json (a run's own score wins), that
+    the seeds table names them, that --keep-runs copies runs only, and that a missing or mixed report is refused."""
+    cwd = tiny_sweep[0]
+    run_report("runs/tiny", "--out", str(tmp_path / "prior"), "--no-plots", cwd=cwd)
+    prior = json.loads((tmp_path / "prior" / "report.json").read_text())
+    for cell in prior.values():  # seed 1's scores made recognisable; seed 2's must lose to seed 2's run
+        cell["clean"]["scores"], cell["confounded"]["scores"] = [123.0, -999.0], [7.0, -999.0]
+    (tmp_path / "prior.json").write_text(json.dumps(prior))
+    for algo in ("sac", "td3"):
+        shutil.copytree(cwd / "runs" / "tiny" / f"Pendulum-v1__{algo}__2", tmp_path / "two" / algo)
+    run_report(tmp_path / "two", "--out", str(tmp_path / "out"), "--no-plots", "--keep-runs", "--scores-from",
+               tmp_path / "prior.json", cwd=cwd)
+    cells = json.loads((tmp_path / "out" / "report.json").read_text())
+    runs = summaries(cwd, "tiny")
+    for key, cell in cells.items():
+        run = runs[f"Pendulum-v1__{key.split('|')[0]}__2"]["eval"]
+        assert cell["seeds"] == [1, 2] and cell["steps"] == [500]
+        assert cell["clean"]["scores"] == [123.0, run["clean"]["mean"]]
+        assert cell["confounded"]["scores"] == [7.0, run["confounded"]["mean"]]
+        assert cell["scores_from"] == {"1": str(tmp_path / "prior.json")}
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert f"| sac | Pendulum-v1 | 1 2 (1: scores from {tmp_path / 'prior.json'}, runs not kept) | 500 |" in md
+    assert sorted(p.name for p in (tmp_path / "out" / "runs").rglob("summary.json")) == ["summary.json"] * 2
+    assert all(p.parent.name.endswith("__2") for p in (tmp_path / "out" / "runs").rglob("summary.json"))
+    prior["sac|Pendulum-v1"]["steps"] = [500, 1000]
+    (tmp_path / "mixed.json").write_text(json.dumps(prior))
+    capsys.readouterr()
+    for bad, why in ((tmp_path / "none.json", "No such file"), (tmp_path / "mixed.json", "mixes budgets")):
+        assert report_py.main([str(tmp_path / "two"), "--out", str(tmp_path / "x"), "--scores-from", str(bad)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: --scores-from: ") and why in err[0]
+
+
 def test_cells_with_one_seed_are_marked(tiny_sweep, tmp_path):
     """Test that a cell resting on fewer than 2 seeds is marked * and has no standard error."""
     shutil.copytree(tiny_sweep[0] / "runs" / "tiny" / "Pendulum-v1__sac__1", tmp_path / "one" / "run")
