@@ -55,10 +55,11 @@ class PrecisionArgs:
     PrecisionArgs)``."""
 
     precision: str = "fp32"
-    """fp32, or bf16: the networks' hidden layers in bf16 under autocast in the updates (fp32 master weights,
-    optimizer state, targets, output layers, losses, log-densities and alpha; action selection and evaluation fp32).
-    Pays where bf16 matrix units exist (AMX or AVX-512 on the CPU; CUDA from Ampere on); a CPU run without them
-    warns at the start, since torch then multiplies bf16 tens of times slower than fp32: docs/speed.md"""
+    """fp32; bf16: the networks' hidden layers in bf16 under autocast in the updates (fp32 master weights,
+    optimizer state, targets, output layers, losses, log-densities and alpha; action selection and evaluation fp32);
+    or auto: bf16 where this run's device has bf16 matrix units, fp32 elsewhere (the summary records the one it
+    ran). bf16 pays where those units exist (AMX or AVX-512 BF16 on the CPU; CUDA from Ampere on); a CPU run without
+    them warns at the start, since torch then multiplies bf16 tens of times slower than fp32: docs/speed.md"""
 
 
 @dataclasses.dataclass
@@ -178,27 +179,38 @@ def check_args(args, choices: dict | None = None, minimum: dict | None = None,
         _check_args(args)
     except (UsageError, ValueError) as e:
         fail(str(e))
+    if getattr(args, "precision", None) == "auto":  # resolved once, here: the run, its checkpoint and summary see it
+        args.precision = "bf16" if fast_bf16(args) else "fp32"
     warning = slow_bf16_warning(args)
     if warning:
         print(warning, file=sys.stderr)
 
 
+def fast_bf16(args) -> bool | None:
+    """Whether this run's device multiplies bf16 on matrix units: a CUDA run, a GPU of compute capability 8.0
+    (Ampere) or newer; a CPU run, where torch hands bf16 to oneDNN (AVX-512 BF16 or AMX:
+    ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, torch's own test); None where torch cannot say."""
+    import torch
+
+    if getattr(args, "cuda", False) and torch.cuda.is_available():
+        return torch.cuda.get_device_capability()[0] >= 8
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return None
+
+
 def slow_bf16_warning(args) -> str | None:
-    """The warning for ``--precision bf16`` on a CPU run where torch has no fast bf16 matmul (neither AVX-512 nor
-    AMX: ``torch.ops.mkldnn._is_mkldnn_bf16_supported()``, torch's own test before it hands bf16 to oneDNN): bf16
-    matmuls then run in a generic kernel, about 50x slower than fp32 on the AMD EPYC of docs/speed.md. None for fp32,
-    a CUDA run, or a torch that cannot say."""
+    """The warning for ``--precision bf16`` on a CPU run where torch has no fast bf16 matmul (``fast_bf16``):
+    bf16 matmuls then run in a generic kernel, about 50x slower than fp32 on the AMD EPYC of docs/speed.md. None for
+    fp32, a CUDA run, or a torch that cannot say."""
     import torch
 
     if getattr(args, "precision", "fp32") != "bf16" or (getattr(args, "cuda", False) and torch.cuda.is_available()):
         return None
-    try:
-        fast = torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    except (AttributeError, RuntimeError):
-        return None
-    return None if fast else ("warning: --precision bf16 on a CPU without bf16 matmul support (no AVX-512 or AMX): "
-                              "torch multiplies bf16 in a generic kernel here, tens of times slower than fp32; "
-                              "use --precision fp32")
+    return None if fast_bf16(args) in (True, None) else (
+        "warning: --precision bf16 on a CPU without bf16 matmul support (no AVX-512 or AMX): torch multiplies bf16 "
+        "in a generic kernel here, tens of times slower than fp32; use --precision fp32")
 
 
 def prepare_rendering(args) -> None:
@@ -232,8 +244,8 @@ def _check_args(args) -> None:
     for name in ("total_timesteps", "num_envs", "eval_episodes"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if getattr(args, "precision", "fp32") not in ("fp32", "bf16"):
-        raise UsageError(f"--precision must be one of fp32, bf16, got {args.precision!r}")
+    if getattr(args, "precision", "fp32") not in ("fp32", "bf16", "auto"):
+        raise UsageError(f"--precision must be one of fp32, bf16, auto, got {args.precision!r}")
     critic_action = getattr(args, "critic_action", "nominal")
     if critic_action not in ("nominal", "executed", "iv"):
         raise UsageError(f"--critic-action must be one of nominal, executed, iv, got {critic_action!r}")

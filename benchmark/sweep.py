@@ -17,6 +17,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 ALGOS = {name: f"{name}_continuous_action.py" for name in ("dosac", "sac", "ace", "td3", "ddpg", "ppo", "rpo")}
+PRECISION_ALGOS = {"dosac", "sac", "ace", "td3", "ddpg"}  # the scripts with --precision (experiment.PrecisionArgs)
 PAPER_ENVS = ["Ant-v4", "Humanoid-v4", "Walker2d-v4", "LunarLanderContinuous-v3"]
 EXPERIMENTS = {
     "custom": "no flags of its own: the algorithms' defaults and what follows --",
@@ -166,6 +167,13 @@ def experiment_flags(experiment, env_id, total_timesteps):
     return flags
 
 
+def pinned_precision(experiment, algo, flags):
+    """A named experiment's runs are fp32 unless its cell says otherwise: its committed runs were, before SAC's
+    default became --precision auto, and a resumed or added seed must match them on any machine."""
+    return ["--precision", "fp32"] if experiment != "custom" and algo in PRECISION_ALGOS and "--precision" not in flags \
+        else []
+
+
 def plan(args):
     """The runs of the sweep: (run_name, log path, command) for each algorithm x env x seed, or for each seed x
     cell of an experiment with cells of its own."""
@@ -181,6 +189,7 @@ def plan(args):
                     args.experiment, MAP_BUDGETS.get(env_id, MUJOCO_BUDGET)))
                 cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed), "--exp-name",
                        label, "--run-name", run_name, "--total-timesteps", str(budget), *flags, *args.extra]
+                cmd += pinned_precision(args.experiment, algo, cmd)
                 runs.append((run_name, Path("runs") / args.name / "logs" / f"{env_id}__{label}__{seed}.log", cmd))
         return runs
     for env_id in args.env_ids:
@@ -190,6 +199,7 @@ def plan(args):
                 cmd = [args.python, str(ROOT / ALGOS[algo]), "--env-id", env_id, "--seed", str(seed),
                        "--exp-name", algo, "--run-name", run_name,
                        *experiment_flags(args.experiment, env_id, args.total_timesteps), *args.extra]
+                cmd += pinned_precision(args.experiment, algo, cmd)
                 runs.append((run_name, Path("runs") / args.name / "logs" / f"{env_id}__{algo}__{seed}.log", cmd))
     return runs
 

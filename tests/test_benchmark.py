@@ -408,6 +408,22 @@ def test_update_overheads_times_each_variant_in_its_own_process():
     assert rows["bf16"][5].strip() == "1.00x [1.00 - 1.00]" and rows["fp32"][5].strip().endswith("]")
 
 
+def test_named_experiments_pin_fp32_and_custom_sweeps_keep_the_defaults(tmp_path):
+    """Test that every run of a named experiment is fp32 where its script has --precision (their committed runs
+    were, before SAC's default became auto), that a custom sweep passes no precision (each script's default), and
+    that a precision given after -- is the one the runs get."""
+    for experiment in ("mujoco-map", "confounded-lq", "paper-confounded"):
+        lines = sweep("--experiment", experiment, "--algos", "sac", "ppo", "--env-ids", "Hopper-v4", "--seeds", "1",
+                      "--dry-run", cwd=tmp_path).stdout.splitlines()[1:]
+        assert lines and all(line.count("--precision") == ("ppo_continuous" not in line) for line in lines), experiment
+        assert all("--precision fp32" in line for line in lines if "ppo_continuous" not in line), experiment
+    custom = sweep("--algos", "sac", "dosac", "--env-ids", "Hopper-v4", "--seeds", "1", "--dry-run", cwd=tmp_path)
+    assert len(custom.stdout.splitlines()) == 3 and "--precision" not in custom.stdout
+    given = sweep("--experiment", "paper-clean", "--algos", "sac", "--env-ids", "Hopper-v4", "--seeds", "1",
+                  "--dry-run", "--", "--precision", "bf16", cwd=tmp_path).stdout.splitlines()[1:]
+    assert len(given) == 1 and given[0].count("--precision") == 1 and "--precision bf16" in given[0]
+
+
 def test_bf16_parity_experiment_pairs_precisions_with_budgets_of_their_own(tmp_path):
     """Test that bf16-parity plans each cell in fp32 and bf16 side by side, clean, at the cell's own budget (SAC 50k,
     DoSAC 30k) unless --total-timesteps says otherwise."""
@@ -418,6 +434,7 @@ def test_bf16_parity_experiment_pairs_precisions_with_budgets_of_their_own(tmp_p
                       "dosac512_bf16"]
     for label, line in zip(labels, lines[1:]):
         assert f"--precision {label.rsplit('_', 1)[1]}" in line and "--confounder none" in line
+        assert line.count("--precision") == 1  # the cell's own, not the pin of pinned_precision
         assert f"--total-timesteps {30000 if 'dosac' in label else 50000}" in line
     short = sweep("--experiment", "bf16-parity", "--seeds", "1", "--total-timesteps", "2000", "--dry-run", cwd=tmp_path)
     assert all("--total-timesteps 2000" in line for line in short.stdout.splitlines()[1:])

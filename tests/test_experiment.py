@@ -184,6 +184,30 @@ def test_track_offline_writes_a_wandb_run(tmp_path):
     assert len(runs) == 1 and any(runs[0].rglob("*.wandb"))
 
 
+def test_auto_precision_follows_the_devices_bf16_units(monkeypatch):
+    """Test that --precision auto becomes bf16 where the run's device has bf16 matrix units and fp32 where it has not
+    (a CPU run: torch's oneDNN bf16 test, also --no-cuda beside a GPU; a CUDA run: compute capability 8.0 or more),
+    that fp32 and bf16 stay as given, and that auto is SAC's default and no other script's."""
+    import torch
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # check_args picks a GL backend: keep this process's as it was
+    sac = importlib.import_module("sac_continuous_action")
+    assert sac.Args().precision == "auto"
+    for script in ("dosac", "td3", "ddpg", "ace"):
+        assert importlib.import_module(f"{script}_continuous_action").Args().precision == "fp32", script
+    #     CPU has them, GPU present, its major capability, --cuda, what auto becomes
+    for cpu_fast, gpu, major, cuda, expected in ((False, False, 8, True, "fp32"), (True, False, 7, True, "bf16"),
+                                                 (False, True, 8, True, "bf16"), (True, True, 7, True, "fp32"),
+                                                 (False, True, 8, False, "fp32"), (True, True, 7, False, "bf16")):
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda f=cpu_fast: f)
+        monkeypatch.setattr(torch.cuda, "is_available", lambda g=gpu: g)
+        monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None, m=major: (m, 0))
+        for given in ("auto", "fp32", "bf16"):
+            args = sac.Args(env_id="Pendulum-v1", cuda=cuda, precision=given)
+            experiment.check_args(args)
+            assert args.precision == (expected if given == "auto" else given), (cpu_fast, gpu, major, cuda, given)
+
+
 def test_bf16_on_a_cpu_without_bf16_matmuls_warns(monkeypatch, capsys):
     """Test that --precision bf16 warns, one line on stderr and the run goes on, where torch has no fast bf16 matmul
     on the CPU (as on the AMD EPYC of docs/speed.md), also for --cuda without a GPU and --no-cuda beside one; and

@@ -137,7 +137,7 @@ CASES += [(script, ["--critic-action", "iv"], "--critic-action iv is implemented
           for script in ("td3_continuous_action.py", "ddpg_continuous_action.py", "ace_continuous_action.py")]
 PRECISION = ("sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
              "ddpg_continuous_action.py", "ace_continuous_action.py")
-CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16") for script in PRECISION]
+CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16, auto") for script in PRECISION]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
@@ -168,6 +168,10 @@ def test_shared_flags_reach_the_summary(workdir):
     assert (ev["kind"], ev["mean"], ev["std"], ev["rho"]) == ("ar1", -0.2, 0.4, 0.5)
     assert summary["eval"]["sweep_horizon"][0]["confounder_horizon"] == 1
     assert summary["compile_seconds"] > 0 and summary["versions"]["torch_threads"] == 1
+    # SAC's default --precision auto: the summary records what it ran, bf16 where this CPU has bf16 matrix units
+    on_units = (torch.cuda.get_device_capability()[0] >= 8 if torch.cuda.is_available()
+                else torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    assert summary["args"]["precision"] == ("bf16" if on_units else "fp32")
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Pendulum-v1",
                "--total-timesteps", "300", "--eval-frequency", "0", "--eval-episodes", "1", "--eval-confounder-stds",
                "--torch-threads", "2", "--run-name", "threads_sac", cwd=workdir)
