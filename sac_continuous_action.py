@@ -38,7 +38,7 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     """torch.compile the critic and actor losses (the first updates compile: summary.json's compile_seconds)"""
     precision: str = "auto"
     """fp32, bf16 or auto (experiment.PrecisionArgs); this script's default is auto, bf16 where the device has bf16
-    matrix units and fp32 elsewhere, since bf16 learned as fp32 did over 8 seeds on Hopper-v4 and HalfCheetah-v4
+    matrix units and fp32 elsewhere, since bf16 showed no loss of return over 8 seeds on Hopper-v4 and HalfCheetah-v4
     (results/bf16_parity; docs/speed.md)"""
 
     # Algorithm specific arguments
