@@ -208,6 +208,80 @@ def test_auto_precision_follows_the_devices_bf16_units(monkeypatch):
             assert args.precision == (expected if given == "auto" else given), (cpu_fast, gpu, major, cuda, given)
 
 
+# experiment.check_args's refusals beyond test_scripts.BAD_INPUT's (each: flags, the start of the message)
+SHARED_REFUSALS = [
+    (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+    (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+    (["--eval-frequency", "-1"], "--eval-frequency must be >= 0 (0 turns periodic evaluation off), got -1"),
+    (["--eval-confounder-stds", "inf"], "--eval-confounder-stds must be finite and >= 0, got [inf]"),
+    (["--eval-confounder-horizons", "-1"], "--eval-confounder-horizons must be >= 0, got [-1]"),
+    (["--env-id", "ConfoundedLQ-v0", "--eval-confounder-probs", "0.5"], "ConfoundedLQ-v0 carries its own AR(1)"),
+    (["--precision", "fp16"], "--precision must be one of fp32, bf16, auto, got 'fp16'"),
+    (["--critic-action", "oracle"], "--critic-action must be one of nominal, executed, iv, got 'oracle'"),
+    (["--iv-frequency", "0"], "--iv-lags must be >= 0 and --iv-frequency >= 1, got 0, 0"),
+    (["--iv-lags", "-1"], "--iv-lags must be >= 0 and --iv-frequency >= 1, got -1, "),
+    (["--env-id", "NoSuchEnv-v9"], "--env-id 'NoSuchEnv-v9' is not a gymnasium environment that gym.make can build "
+                                   "(NameNotFound: "),
+    (["--confounder", "ar1", "--confounder-rho", "1.5"], "--confounder: "),
+    (["--eval-confounder", "ar1", "--eval-confounder-rho", "1.5"], "--eval-confounder: "),
+    (["--capture-video"], '--capture-video needs moviepy: pip install -e ".[video]"'),
+]
+# values at the edges of what check_args allows, each accepted
+SHARED_EDGES = [["--eval-frequency", "0", "--eval-confounder-stds", "0", "--eval-confounder-horizons", "0",
+                 "--eval-confounder-probs", "0", "1"], ["--critic-action", "executed"],
+                ["--critic-action", "iv", "--iv-lags", "0", "--iv-frequency", "1"]]
+
+
+def test_check_args_refuses_in_the_test_process(monkeypatch, capsys):
+    """Test ``experiment.check_args`` itself, in this process (where mutation testing sees it; test_scripts runs
+    the refusals through the scripts): each refusal exits with status 2 and one line on stderr (its start as
+    written, for the refusals of SHARED_REFUSALS), the values at each limit pass, TD3's Args (no IV) refuse
+    --critic-action iv, and the Args of a script without --precision or --critic-action (PPO) pass as they are."""
+    import tyro
+
+    from test_scripts import BAD_INPUT
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # check_args picks a GL backend: keep this process's as it was
+    sac, td3, ppo = (importlib.import_module(f"{name}_continuous_action") for name in ("sac", "td3", "ppo"))
+    monkeypatch.setitem(sys.modules, "moviepy", None)  # an import of moviepy now raises ImportError
+    cases = [(sac, flags, message, False) for flags, message in BAD_INPUT]
+    cases += [(sac, flags, message, True) for flags, message in SHARED_REFUSALS]
+    cases += [(td3, ["--critic-action", "iv"], "--critic-action iv is implemented in sac_continuous_action.py", True)]
+    for module, flags, message, at_start in cases:
+        args = tyro.cli(module.Args, args=["--env-id", "Pendulum-v1", *flags])
+        with pytest.raises(SystemExit) as exit_info:
+            experiment.check_args(args)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and err.count("\n") == 1, (flags, err)
+        assert err.startswith("error: " + (message if at_start else "")) and message in err, (flags, err)
+    for flags in SHARED_EDGES:
+        experiment.check_args(tyro.cli(sac.Args, args=["--env-id", "Pendulum-v1", *flags]))
+        assert capsys.readouterr().err == "", flags
+    args = ppo.Args(env_id="Pendulum-v1")
+    experiment.check_args(args)
+    assert not hasattr(args, "precision") and capsys.readouterr().err == ""
+
+
+def test_prepare_rendering_picks_egl_only_without_a_display_or_a_choice(monkeypatch, capsys):
+    """Test that ``prepare_rendering`` sets MUJOCO_GL=egl where there is no X or Wayland display and the user chose no
+    backend, leaves MUJOCO_GL alone otherwise, and hands MuJoCo's warnings to one stderr line each."""
+    import mujoco
+
+    args = experiment.RunArgs()
+    for display, wayland, chosen, expected in ((None, None, None, "egl"), (":0", None, None, None),
+                                               (None, "wayland-0", None, None), (None, None, "osmesa", "osmesa")):
+        for name, value in (("DISPLAY", display), ("WAYLAND_DISPLAY", wayland), ("MUJOCO_GL", chosen)):
+            if value is None:
+                monkeypatch.delenv(name, raising=False)
+            else:
+                monkeypatch.setenv(name, value)
+        experiment.prepare_rendering(args)
+        assert os.environ.get("MUJOCO_GL") == expected, (display, wayland, chosen)
+    mujoco.get_mju_user_warning()("a test warning")
+    captured = capsys.readouterr()
+    assert captured.err == "MuJoCo warning: a test warning\n" and captured.out == ""
+
+
 def test_bf16_on_a_cpu_without_bf16_matmuls_warns(monkeypatch, capsys):
     """Test that --precision bf16 warns, one line on stderr and the run goes on, where torch has no fast bf16 matmul
     on the CPU (as on the AMD EPYC of docs/speed.md), also for --cuda without a GPU and --no-cuda beside one; and
