@@ -373,16 +373,37 @@ def did(sac_mem, oracle_mem, sac_iid, oracle_iid):
     return d, d - half, d + half, float(stats.t.ppf(0.975, df) + stats.t.ppf(0.80, df)) * se
 
 
+def did_row(first, n, sac, other, sac_iid, other_iid, name):
+    """The cells of one difference-in-differences row, evaluation n: (other - SAC) under memory noise minus the same
+    under iid, its Welch interval, what the seeds could detect and the verdict ("{name} gains more" where it
+    resolves above 0)."""
+    d, lo, hi, mde = did(sac[n]["scores"], other[n]["scores"], sac_iid[n]["scores"], other_iid[n]["scores"])
+    gap, gap_iid = other[n]["mean"] - sac[n]["mean"], other_iid[n]["mean"] - sac_iid[n]["mean"]
+    if np.isnan(lo):  # did() gives no interval where a cell has one seed
+        interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
+    else:
+        interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
+        verdict = "not resolved" if lo <= 0 <= hi else (f"{name} gains more" if lo > 0 else "SAC gains more")
+    seeds = f"{len(sac['seeds'])}/{len(other['seeds'])}"
+    return f"| {first} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |"
+
+
+DID_HOW = ("each the mean over seeds of its runs' mean evaluation return; the effect = the gap under the memory "
+           "confounder minus the gap under iid noise of the same std. 95% Welch t interval over the four cells' seeds "
+           "(independent cells, Welch-Satterthwaite degrees of freedom); detectable: the smallest effect these seeds "
+           "would detect ((t_0.975 + t_0.80) standard errors: 5% test, 80% power).")
+
+
 def map_markdown(table_cells, reps=REPS):
     """The mujoco-map's tables, per env and memory confounder c: each c_method against c_sac and c_oracle
-    (probability of improvement, clean and confounded), and, where the iid cells are there as the control, the
-    difference-in-differences of ``did``."""
+    (probability of improvement, clean and confounded); where the iid cells are there as the control, the
+    difference-in-differences of ``did`` for the oracle (the effect of confounding) and, for each method that has
+    its own iid cell, the same contrast of its gain over SAC (what of that gain the confounding explains)."""
     lines = []
     for e in sorted({e for _, e in table_cells}):
         get = lambda m: table_cells.get((m, e))  # noqa: E731
-        # the iid cells are the effect's control; without them the method rows still compare with SAC and the oracle
-        control = get("iid_sac") is not None and get("iid_oracle") is not None
-        rows, pairs = [], []
+        sac_iid, oracle_iid = get("iid_sac"), get("iid_oracle")
+        rows, pairs, gains = [], [], []
         for c in ("iid", *MEMORY_CONFOUNDERS):
             sac, oracle = get(f"{c}_sac"), get(f"{c}_oracle")
             if sac is None or oracle is None:
@@ -395,28 +416,17 @@ def map_markdown(table_cells, reps=REPS):
                 rows.append(f"| {m} | {len(cell['seeds'])} | {cell['clean']['mean']:.2f} ± {cell['clean']['se']:.2f} "
                             f"| {cell['confounded']['mean']:.2f} ± {cell['confounded']['se']:.2f} | "
                             + " | ".join(f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in ps) + " |")
-            if c == "iid" or not control:
-                continue
-            for n in ("clean", "confounded"):
-                d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], get("iid_sac")[n]["scores"],
-                                     get("iid_oracle")[n]["scores"])
-                gap = oracle[n]["mean"] - sac[n]["mean"]
-                gap_iid = get("iid_oracle")[n]["mean"] - get("iid_sac")[n]["mean"]
-                seeds = f"{len(sac['seeds'])}/{len(oracle['seeds'])}"
-                if np.isnan(lo):  # did() gives no interval where a cell has one seed
-                    interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
-                else:
-                    interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
-                    verdict = "not resolved" if lo <= 0 <= hi else ("oracle gains more" if lo > 0 else "SAC gains more")
-                pairs.append(f"| {c} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |")
+                method = split_label(m)[1]
+                own_iid = get(f"iid_{method}")
+                if c != "iid" and sac_iid is not None and own_iid is not None and len(own_iid["seeds"]) >= 2:
+                    gains += [did_row(f"{method} | {c}", n, sac, cell, sac_iid, own_iid, method)
+                              for n in ("clean", "confounded")]
+            if c != "iid" and sac_iid is not None and oracle_iid is not None:
+                pairs += [did_row(c, n, sac, oracle, sac_iid, oracle_iid, "oracle") for n in ("clean", "confounded")]
         if pairs:
             lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
-                      "gap = oracle (SAC with --critic-action executed) minus SAC, each the mean over seeds of its runs' "
-                      "mean evaluation return; the effect = the gap under the memory confounder minus the gap under iid "
-                      "noise of the same std (what learning on the executed action gives anyway). 95% Welch t interval "
-                      "over the four cells' seeds (independent cells, Welch-Satterthwaite degrees of freedom); "
-                      "detectable: the smallest effect these seeds would detect ((t_0.975 + t_0.80) standard errors: "
-                      "5% test, 80% power).", "",
+                      "gap = oracle (SAC with --critic-action executed) minus SAC, " + DID_HOW + " The gap under iid is "
+                      "what learning on the executed action gives anyway.", "",
                       "| confounder | evaluation | seeds (SAC/oracle) | gap | gap under iid | effect [95% CI] | detectable "
                       "| |", "|---|---|---|---|---|---|---|---|", *pairs, ""]
         if rows:
@@ -425,6 +435,12 @@ def map_markdown(table_cells, reps=REPS):
                       "difference).", "",
                       "| method | seeds | clean | confounded | P(> SAC) clean | P(> oracle) clean | P(> SAC) confounded "
                       "| P(> oracle) confounded |", "|---|---|---|---|---|---|---|---|", *rows, ""]
+        if gains:
+            lines += [f"## {e}: each method's gain over SAC, under memory noise against under iid", "",
+                      "gap = the method minus SAC, " + DID_HOW + " The gap under iid is what the method gives where "
+                      "nothing is confounded; a resolved effect is a gain (or loss) that the confounding explains.", "",
+                      "| method | confounder | evaluation | seeds (SAC/method) | gap | gap under iid | effect [95% CI] "
+                      "| detectable | |", "|---|---|---|---|---|---|---|---|---|", *gains, ""]
     return lines
 
 

@@ -500,7 +500,8 @@ def test_difference_in_differences_and_its_table(tmp_path):
     excludes 0 for a clear effect only and holds the true effect about 95% of the time even at 2 seeds a cell
     (where a percentile bootstrap holds it about 78% of the time), that the detectable effect is (t_0.975 + t_0.80)
     standard errors, and that the table names each verdict and compares a history cell with its confounder's SAC
-    and oracle, also without the iid cells (then with no effect)."""
+    and oracle, also without the iid cells (then with no effect), and, where the method has its own iid cell, the
+    same contrast of its gain over SAC."""
     from scipy import stats
 
     rng = np.random.default_rng(0)
@@ -535,6 +536,14 @@ def test_difference_in_differences_and_its_table(tmp_path):
                                                     reps=200))
     assert "difference-in-differences" not in without_iid  # no control, no effect; the history row stays
     assert next(line for line in without_iid.splitlines() if line.startswith("| episodic_sac_h4 |")) == h4
+    assert "gain over SAC" not in md  # no iid_sac_h4 cell: no control for the method's gain
+    h4_iid = sac_i + 0.5
+    gains = "\n".join(report_py.map_markdown({**cells, ("iid_sac_h4", "Reacher-v4"): cell(h4_iid)}, reps=200))
+    row = next(line for line in gains.splitlines() if line.startswith("| sac_h4 | episodic | clean |"))
+    gain = ((oracle_m + 1.0).mean() - sac_m.mean()) - (h4_iid.mean() - sac_i.mean())
+    gaps = f"{(oracle_m + 1.0).mean() - sac_m.mean():+.2f} | {h4_iid.mean() - sac_i.mean():+.2f}"
+    assert f"| 8/8 | {gaps} | {gain:+.2f} [" in row
+    assert row.endswith("sac_h4 gains more |")  # its gain over SAC about 4 under memory noise, 0.5 under iid
     one_seed = "\n".join(report_py.map_markdown({**cells, ("iid_sac", "Reacher-v4"): cell(sac_i[:1])}, reps=200))
     row = next(line for line in one_seed.splitlines() if line.startswith("| episodic | clean |"))
     assert row.endswith("(no interval) | n/a | a cell with one seed: a pilot, not resolved |")
