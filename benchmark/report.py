@@ -394,6 +394,15 @@ DID_HOW = ("each the mean over seeds of its runs' mean evaluation return; the ef
            "would detect ((t_0.975 + t_0.80) standard errors: 5% test, 80% power).")
 
 
+DID_COLUMNS = ["gap", "gap under iid", "effect [95% CI]", "detectable", ""]
+
+
+def section(title, text, columns, rows):
+    """A report section: its heading, one paragraph saying how its figures were made, and its table."""
+    header = "|" + "".join(f" {c} |" if c else " |" for c in columns)
+    return [f"## {title}", "", text, "", header, "|" + "---|" * len(columns), *rows, ""]
+
+
 def map_markdown(table_cells, reps=REPS):
     """The mujoco-map's tables, per env and memory confounder c: each c_method against c_sac and c_oracle
     (probability of improvement, clean and confounded); where the iid cells are there as the control, the
@@ -424,23 +433,21 @@ def map_markdown(table_cells, reps=REPS):
             if c != "iid" and sac_iid is not None and oracle_iid is not None:
                 pairs += [did_row(c, n, sac, oracle, sac_iid, oracle_iid, "oracle") for n in ("clean", "confounded")]
         if pairs:
-            lines += [f"## {e}: the effect of confounding (difference-in-differences)", "",
-                      "gap = oracle (SAC with --critic-action executed) minus SAC, " + DID_HOW + " The gap under iid is "
-                      "what learning on the executed action gives anyway.", "",
-                      "| confounder | evaluation | seeds (SAC/oracle) | gap | gap under iid | effect [95% CI] | detectable "
-                      "| |", "|---|---|---|---|---|---|---|---|", *pairs, ""]
+            lines += section(f"{e}: the effect of confounding (difference-in-differences)",
+                             "gap = oracle (SAC with --critic-action executed) minus SAC, " + DID_HOW + " The gap under "
+                             "iid is what learning on the executed action gives anyway.",
+                             ["confounder", "evaluation", "seeds (SAC/oracle)", *DID_COLUMNS], pairs)
         if rows:
-            lines += [f"## {e}: each method against SAC and the oracle under the same confounder", "",
-                      "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "
-                      "difference).", "",
-                      "| method | seeds | clean | confounded | P(> SAC) clean | P(> oracle) clean | P(> SAC) confounded "
-                      "| P(> oracle) confounded |", "|---|---|---|---|---|---|---|---|", *rows, ""]
+            lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
+                             "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "
+                             "difference).", ["method", "seeds", "clean", "confounded", "P(> SAC) clean",
+                                              "P(> oracle) clean", "P(> SAC) confounded", "P(> oracle) confounded"], rows)
         if gains:
-            lines += [f"## {e}: each method's gain over SAC, under memory noise against under iid", "",
-                      "gap = the method minus SAC, " + DID_HOW + " The gap under iid is what the method gives where "
-                      "nothing is confounded; a resolved effect is a gain (or loss) that the confounding explains.", "",
-                      "| method | confounder | evaluation | seeds (SAC/method) | gap | gap under iid | effect [95% CI] "
-                      "| detectable | |", "|---|---|---|---|---|---|---|---|---|", *gains, ""]
+            lines += section(f"{e}: each method's gain over SAC, under memory noise against under iid",
+                             "gap = the method minus SAC, " + DID_HOW + " The gap under iid is what the method gives "
+                             "where nothing is confounded; a resolved effect is a gain (or loss) that the confounding "
+                             "explains.", ["method", "confounder", "evaluation", "seeds (SAC/method)", *DID_COLUMNS],
+                             gains)
     return lines
 
 
