@@ -384,7 +384,7 @@ def did_row(first, n, sac, other, sac_iid, other_iid, name):
     else:
         interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
         verdict = "not resolved" if lo <= 0 <= hi else (f"{name} gains more" if lo > 0 else "SAC gains more")
-    seeds = f"{len(sac['seeds'])}/{len(other['seeds'])}"
+    seeds = f"{len(sac['seeds'])}/{len(other['seeds'])}, iid {len(sac_iid['seeds'])}/{len(other_iid['seeds'])}"
     return f"| {first} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |"
 
 
@@ -436,7 +436,7 @@ def map_markdown(table_cells, reps=REPS):
             lines += section(f"{e}: the effect of confounding (difference-in-differences)",
                              "gap = oracle (SAC with --critic-action executed) minus SAC, " + DID_HOW + " The gap under "
                              "iid is what learning on the executed action gives anyway.",
-                             ["confounder", "evaluation", "seeds (SAC/oracle)", *DID_COLUMNS], pairs)
+                             ["confounder", "evaluation", "seeds (SAC/oracle, iid)", *DID_COLUMNS], pairs)
         if rows:
             lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
                              "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "
@@ -446,7 +446,7 @@ def map_markdown(table_cells, reps=REPS):
             lines += section(f"{e}: each method's gain over SAC, under memory noise against under iid",
                              "gap = the method minus SAC, " + DID_HOW + " The gap under iid is what the method gives "
                              "where nothing is confounded; a resolved effect is a gain (or loss) that the confounding "
-                             "explains.", ["method", "confounder", "evaluation", "seeds (SAC/method)", *DID_COLUMNS],
+                             "explains.", ["method", "confounder", "evaluation", "seeds (SAC/method, iid)", *DID_COLUMNS],
                              gains)
     return lines
 

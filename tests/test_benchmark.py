@@ -529,7 +529,7 @@ def test_difference_in_differences_and_its_table(tmp_path):
              ("episodic_sac_h4", "Reacher-v4"): cell(oracle_m + 1.0)}
     md = "\n".join(report_py.map_markdown(cells, reps=200))
     row = next(line for line in md.splitlines() if line.startswith("| episodic | clean |"))
-    assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8 |" in row
+    assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8, iid 8/8 |" in row
     h4 = next(line for line in md.splitlines() if line.startswith("| episodic_sac_h4 |"))
     assert h4.count("1.00 [") >= 2  # above SAC and the oracle on every seed
     without_iid = "\n".join(report_py.map_markdown({k: c for k, c in cells.items() if not k[0].startswith("iid_")},
@@ -537,12 +537,12 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert "difference-in-differences" not in without_iid  # no control, no effect; the history row stays
     assert next(line for line in without_iid.splitlines() if line.startswith("| episodic_sac_h4 |")) == h4
     assert "gain over SAC" not in md  # no iid_sac_h4 cell: no control for the method's gain
-    h4_iid = sac_i + 0.5
+    h4_iid = sac_i[:5] + 0.5  # fewer seeds than SAC's iid cell: the row counts each of the four cells
     gains = "\n".join(report_py.map_markdown({**cells, ("iid_sac_h4", "Reacher-v4"): cell(h4_iid)}, reps=200))
     row = next(line for line in gains.splitlines() if line.startswith("| sac_h4 | episodic | clean |"))
     gain = ((oracle_m + 1.0).mean() - sac_m.mean()) - (h4_iid.mean() - sac_i.mean())
     gaps = f"{(oracle_m + 1.0).mean() - sac_m.mean():+.2f} | {h4_iid.mean() - sac_i.mean():+.2f}"
-    assert f"| 8/8 | {gaps} | {gain:+.2f} [" in row
+    assert f"| 8/8, iid 8/5 | {gaps} | {gain:+.2f} [" in row
     assert row.endswith("sac_h4 gains more |")  # its gain over SAC about 4 under memory noise, 0.5 under iid
     one_seed = "\n".join(report_py.map_markdown({**cells, ("iid_sac", "Reacher-v4"): cell(sac_i[:1])}, reps=200))
     row = next(line for line in one_seed.splitlines() if line.startswith("| episodic | clean |"))
