@@ -4,6 +4,7 @@ estimate a^ against the executed a + u that the wrapper reports (the oracle the 
 
     python benchmark/iv_fit.py --env-id ConfoundedLQ-v0 --steps 20000
     python benchmark/iv_fit.py --env-id Hopper-v4 --steps 50000
+    python benchmark/iv_fit.py --env-id Reacher-v4 --confounder episodic
 
 The policy: on ConfoundedLQ-v0 a = 3 tanh(-0.5 s + 0.4 d), d ~ N(0, 1); elsewhere uniform random actions, d the
 action in [-1, 1] units (as in the scripts' warm-up).
@@ -58,14 +59,17 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env-id", default="Hopper-v4")
     p.add_argument("--steps", type=int, default=50000)
-    p.add_argument("--rho", type=float, default=0.8, help="the AR(1) confounder's rho (std 0.5)")
+    p.add_argument("--confounder", default="ar1", choices=["ar1", "episodic"], help="std 0.5 either way")
+    p.add_argument("--rho", type=float, default=0.8, help="the AR(1) confounder's rho")
     p.add_argument("--lags", type=int, default=0, help="--iv-lags (0: the scripts' default)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    confounder = confounding.Confounder("ar1", std=0.5, rho=args.rho)
+    episodic = args.confounder == "episodic"
+    confounder = confounding.Confounder(args.confounder, std=0.5, rho=0.0 if episodic else args.rho)
     iv, rows = rollout(args.env_id, confounder, args.steps, args.seed, args.lags)
     q = fit_quality(iv, *rows)
-    print(f"{args.env_id}, ar1 rho {args.rho} std 0.5, {args.steps} steps, {iv.lags} lags: RMSE of a^ against a + u "
+    name = "episodic" if episodic else f"ar1 rho {args.rho}"
+    print(f"{args.env_id}, {name} std 0.5, {args.steps} steps, {iv.lags} lags: RMSE of a^ against a + u "
           f"{q['rmse_estimate']:.3f} (the nominal a: {q['rmse_nominal']:.3f}); corr(u^, u) per action dim "
           f"{', '.join(f'{c:.2f}' for c in q['corr_u'])}")
 

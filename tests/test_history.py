@@ -240,3 +240,16 @@ def test_lq_gains_of_a_history_agent_pass_its_history_seed_and_critic_on():
     assert len(np.unique(visited, axis=0)) == len(visited)  # no state twice: each picked one has one row
     rows = [int(np.flatnonzero((visited == s).all(1))[0]) for s in states]
     assert rows == sorted(rows) and max(np.diff(rows)) <= 3
+
+
+def test_history_info_measures_what_the_history_reveals_of_u():
+    """Test benchmark/history_info.py on ConfoundedLQ-v0 (s' = s + a + u, no other noise): under an episodic bias one
+    past transition reveals u (u = s_t - s_{t-1} - a_{t-1}, so the MLP's held-out R^2 is near 1) where the state
+    alone reveals part of it; under iid noise nothing reveals u_t, though the past reveals u_{t-1} exactly, so a
+    target off by one step would show here."""
+    from benchmark import history_info
+    episodic = history_info.measure(LQ_ID, Confounder("episodic", std=0.5), 4000, [0, 1], updates=1000)
+    assert [row["obs_dim"] for row in episodic] == [1, 4]
+    assert 0.1 < episodic[0]["mlp_r2"] < 0.7 and episodic[1]["mlp_r2"] > 0.9
+    iid = history_info.measure(LQ_ID, Confounder("iid", std=0.5), 4000, [1], updates=500)
+    assert abs(iid[0]["linear_r2"]) < 0.05 and iid[0]["mlp_r2"] < 0.05

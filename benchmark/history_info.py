@@ -1,0 +1,114 @@
+"""How much of the hidden noise u_t an agent's observation reveals, before any training: the held-out R^2 of u_t
+fitted on what a ``--history H`` agent observes when it chooses a_t (H = 0: the state alone), by least squares and
+by a small MLP. It bounds what memory can give: where H = 1 already reveals nearly all of u, a longer history or a
+recurrent encoder adds no information, only an easier or a harder function to learn.
+
+    python benchmark/history_info.py --env-id Reacher-v4 --confounder episodic --histories 0 1 4
+    python benchmark/history_info.py --env-id ConfoundedLQ-v0 --confounder ar1 --rho 0.95
+
+Actions are uniform in the action box (the scripts' warm-up); the noise has std 0.5, u_t is ``info["u"]`` of the
+step a_t is sent to. The first 80% of the steps fit, the last 20% test; R^2 is averaged over the action dims.
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import confounding  # noqa: E402
+
+
+def rollout(env_id: str, confounder: confounding.Confounder, steps: int, history: int, seed: int = 0):
+    """(observations, u): what a ``--history history`` agent saw before each of ``steps`` uniform random actions,
+    and the noise that action got. A shorter history's view is the first columns (``view``)."""
+    env = confounding.make(env_id, confounder, seed=seed, history=history)
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    xs, us = [], []
+    for _ in range(steps):
+        action = env.action_space.sample()
+        next_obs, _, terminated, truncated, info = env.step(action)
+        xs.append(obs)
+        us.append(np.asarray(info["u"], dtype=np.float64).ravel())
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    env.close()
+    return np.asarray(xs, dtype=np.float64), np.asarray(us)
+
+
+def view(x: np.ndarray, obs_dim: int, act_dim: int, history: int) -> np.ndarray:
+    """The columns a ``--history history`` agent sees: o_t and its first ``history`` (o, a, mask) blocks."""
+    return x[:, : obs_dim + history * (obs_dim + act_dim + 1)]
+
+
+def r2(pred: np.ndarray, u: np.ndarray) -> float:
+    """1 - SSE / SST per action dim, averaged."""
+    return float(np.mean(1.0 - ((u - pred) ** 2).sum(0) / ((u - u.mean(0)) ** 2).sum(0)))
+
+
+def linear_r2(x_fit, u_fit, x_test, u_test) -> float:
+    """Held-out R^2 of least squares of u on (x, 1)."""
+    theta = np.linalg.lstsq(np.c_[x_fit, np.ones(len(x_fit))], u_fit, rcond=None)[0]
+    return r2(np.c_[x_test, np.ones(len(x_test))] @ theta, u_test)
+
+
+def mlp_r2(x_fit, u_fit, x_test, u_test, updates: int = 3000, seed: int = 0) -> float:
+    """Held-out R^2 of a 2 x 128 ReLU MLP fitted to u by Adam (lr 1e-3, batch 256) on standardised inputs."""
+    torch.manual_seed(seed)
+    mean, std = x_fit.mean(0), x_fit.std(0) + 1e-6
+    xf, xt = (torch.tensor((x - mean) / std, dtype=torch.float32) for x in (x_fit, x_test))
+    uf = torch.tensor(u_fit, dtype=torch.float32)
+    net = torch.nn.Sequential(torch.nn.Linear(xf.shape[1], 128), torch.nn.ReLU(), torch.nn.Linear(128, 128),
+                              torch.nn.ReLU(), torch.nn.Linear(128, uf.shape[1]))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(updates):
+        idx = torch.randint(len(xf), (256,), generator=gen)
+        loss = (net(xf[idx]) - uf[idx]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return r2(net(xt).double().numpy(), u_test)
+
+
+def measure(env_id: str, confounder: confounding.Confounder, steps: int, histories, seed: int = 0,
+            updates: int = 3000) -> list[dict]:
+    """One row per history length: its observation size and the held-out linear and MLP R^2 of u_t on it."""
+    x, u = rollout(env_id, confounder, steps, max(histories), seed)
+    env = confounding.make(env_id, confounding.Confounder("none"))
+    obs_dim, act_dim = env.observation_space.shape[0], int(np.prod(env.action_space.shape))
+    env.close()
+    cut = int(0.8 * len(x))
+    rows = []
+    for h in histories:
+        v = view(x, obs_dim, act_dim, h)
+        rows.append({"history": h, "obs_dim": v.shape[1], "linear_r2": linear_r2(v[:cut], u[:cut], v[cut:], u[cut:]),
+                     "mlp_r2": mlp_r2(v[:cut], u[:cut], v[cut:], u[cut:], updates, seed)})
+    return rows
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-id", default="Reacher-v4")
+    p.add_argument("--confounder", default="episodic", choices=["iid", "ar1", "episodic"])
+    p.add_argument("--rho", type=float, default=0.95, help="the AR(1) confounder's rho")
+    p.add_argument("--steps", type=int, default=30000)
+    p.add_argument("--histories", type=int, nargs="+", default=[0, 1, 4])
+    p.add_argument("--updates", type=int, default=3000, help="the MLP's Adam updates")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    if args.steps < 100 or min(args.histories) < 0:
+        sys.exit("history_info.py: --steps must be >= 100 and every --histories value >= 0")
+    torch.set_num_threads(1)
+    confounder = confounding.Confounder(args.confounder, std=0.5, rho=args.rho if args.confounder == "ar1" else 0.0)
+    name = f"{args.confounder}" + (f" rho {args.rho}" if args.confounder == "ar1" else "")
+    print(f"{args.env_id}, {name} std 0.5, {args.steps} uniform random steps (80% fit, 20% test):")
+    print("| history | obs dim | linear R^2 | MLP R^2 |\n|---|---|---|---|")
+    for row in measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates):
+        print(f"| {row['history']} | {row['obs_dim']} | {row['linear_r2']:.3f} | {row['mlp_r2']:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
