@@ -7,9 +7,13 @@ recurrent encoder adds no information, only an easier or a harder function to le
     python benchmark/history_info.py --env-id ConfoundedLQ-v0 --confounder ar1 --rho 0.95
 
 Actions are uniform in the action box (the scripts' warm-up); the noise has std 0.5, u_t is ``info["u"]`` of the
-step a_t is sent to. The first 80% of the steps fit, the last 20% test; R^2 is averaged over the action dims.
+step a_t is sent to. The first 80% of the steps fit, the last 20% test (whole episodes on either side but one);
+R^2 is averaged over the action dims.
+Episodes are cut at ``--max-episode-steps`` (100): an episodic bias takes one value per episode, and 30 episodes of
+HalfCheetah's 1000 steps give an MLP too few to learn from (it memorises them: a negative held-out R^2).
 """
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -20,10 +24,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import confounding  # noqa: E402
 
 
-def rollout(env_id: str, confounder: confounding.Confounder, steps: int, history: int, seed: int = 0):
+def rollout(env_id: str, confounder: confounding.Confounder, steps: int, history: int, seed: int = 0,
+            max_episode_steps: int | None = None):
     """(observations, u): what a ``--history history`` agent saw before each of ``steps`` uniform random actions,
-    and the noise that action got. A shorter history's view is the first columns (``view``)."""
-    env = confounding.make(env_id, confounder, seed=seed, history=history)
+    and the noise that action got, episodes cut at ``max_episode_steps`` (None: the env's own limit). A shorter
+    history's view is the first columns (``view``)."""
+    env = confounding.make(env_id, confounder, seed=seed, history=history, max_episode_steps=max_episode_steps)
     env.action_space.seed(seed)
     obs, _ = env.reset(seed=seed)
     xs, us = [], []
@@ -54,29 +60,37 @@ def linear_r2(x_fit, u_fit, x_test, u_test) -> float:
 
 
 def mlp_r2(x_fit, u_fit, x_test, u_test, updates: int = 3000, seed: int = 0) -> float:
-    """Held-out R^2 of a 2 x 128 ReLU MLP fitted to u by Adam (lr 1e-3, batch 256) on standardised inputs."""
+    """Held-out R^2 of a 2 x 128 ReLU MLP fitted to u by Adam (lr 1e-3, batch 256) on standardised inputs, stopped
+    early: the last eighth of the fit rows validate every 250 updates, and the test R^2 is the best validation's."""
     torch.manual_seed(seed)
     mean, std = x_fit.mean(0), x_fit.std(0) + 1e-6
     xf, xt = (torch.tensor((x - mean) / std, dtype=torch.float32) for x in (x_fit, x_test))
     uf = torch.tensor(u_fit, dtype=torch.float32)
+    cut = len(xf) - len(xf) // 8
+    (xf, xv), (uf, uv) = (xf[:cut], xf[cut:]), (uf[:cut], u_fit[cut:])
     net = torch.nn.Sequential(torch.nn.Linear(xf.shape[1], 128), torch.nn.ReLU(), torch.nn.Linear(128, 128),
                               torch.nn.ReLU(), torch.nn.Linear(128, uf.shape[1]))
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     gen = torch.Generator().manual_seed(seed)
-    for _ in range(updates):
+    best = (-math.inf, None)
+    for update in range(1, updates + 1):
         idx = torch.randint(len(xf), (256,), generator=gen)
         loss = (net(xf[idx]) - uf[idx]).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    with torch.no_grad():
-        return r2(net(xt).double().numpy(), u_test)
+        if update % 250 == 0 or update == updates:
+            with torch.no_grad():
+                val = r2(net(xv).double().numpy(), uv)
+                if val > best[0]:
+                    best = (val, r2(net(xt).double().numpy(), u_test))
+    return best[1]
 
 
 def measure(env_id: str, confounder: confounding.Confounder, steps: int, histories, seed: int = 0,
-            updates: int = 3000) -> list[dict]:
+            updates: int = 3000, max_episode_steps: int | None = None) -> list[dict]:
     """One row per history length: its observation size and the held-out linear and MLP R^2 of u_t on it."""
-    x, u = rollout(env_id, confounder, steps, max(histories), seed)
+    x, u = rollout(env_id, confounder, steps, max(histories), seed, max_episode_steps)
     env = confounding.make(env_id, confounding.Confounder("none"))
     obs_dim, act_dim = env.observation_space.shape[0], int(np.prod(env.action_space.shape))
     env.close()
@@ -97,16 +111,19 @@ def main():
     p.add_argument("--steps", type=int, default=30000)
     p.add_argument("--histories", type=int, nargs="+", default=[0, 1, 4])
     p.add_argument("--updates", type=int, default=3000, help="the MLP's Adam updates")
+    p.add_argument("--max-episode-steps", type=int, default=100, help="episodes cut here (0: the env's own limit)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    if args.steps < 100 or min(args.histories) < 0:
-        sys.exit("history_info.py: --steps must be >= 100 and every --histories value >= 0")
+    if args.steps < 100 or min(args.histories) < 0 or args.max_episode_steps < 0:
+        sys.exit("history_info.py: --steps must be >= 100, every --histories value and --max-episode-steps >= 0")
     torch.set_num_threads(1)
     confounder = confounding.Confounder(args.confounder, std=0.5, rho=args.rho if args.confounder == "ar1" else 0.0)
     name = f"{args.confounder}" + (f" rho {args.rho}" if args.confounder == "ar1" else "")
-    print(f"{args.env_id}, {name} std 0.5, {args.steps} uniform random steps (80% fit, 20% test):")
+    cut = args.max_episode_steps or None
+    print(f"{args.env_id}, {name} std 0.5, {args.steps} uniform random steps (80% fit, 20% test), episodes cut at "
+          f"{cut or 'the env limit'}:")
     print("| history | obs dim | linear R^2 | MLP R^2 |\n|---|---|---|---|")
-    for row in measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates):
+    for row in measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates, cut):
         print(f"| {row['history']} | {row['obs_dim']} | {row['linear_r2']:.3f} | {row['mlp_r2']:.3f} |")
 
 
