@@ -8,15 +8,16 @@ recurrent encoder adds no information, only an easier or a harder function to le
 
 Actions are uniform in the action box (the scripts' warm-up); the noise has std 0.5, u_t is ``info["u"]`` of the
 step a_t is sent to. The first 80% of the steps fit, the last 20% test (whole episodes on either side but one);
-R^2 is averaged over the action dims.
-Episodes are cut at ``--max-episode-steps`` (100): an episodic bias takes one value per episode, and 30 episodes of
-HalfCheetah's 1000 steps give an MLP too few to learn from (it memorises them: a negative held-out R^2).
+R^2 is averaged over the action dims. Episodes are cut at ``--max-episode-steps`` (100): an episodic bias takes
+one value per episode, and 30 episodes of HalfCheetah's 1000 steps give an MLP too few to learn from (it memorises
+them: a negative held-out R^2).
 """
 import argparse
 import math
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -120,10 +121,14 @@ def main():
     confounder = confounding.Confounder(args.confounder, std=0.5, rho=args.rho if args.confounder == "ar1" else 0.0)
     name = f"{args.confounder}" + (f" rho {args.rho}" if args.confounder == "ar1" else "")
     cut = args.max_episode_steps or None
+    try:
+        rows = measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates, cut)
+    except (gym.error.Error, ValueError) as e:  # an unknown env id, a non-Box space: one line, no traceback
+        sys.exit(f"history_info.py: {e}")
     print(f"{args.env_id}, {name} std 0.5, {args.steps} uniform random steps (80% fit, 20% test), episodes cut at "
           f"{cut or 'the env limit'}:")
     print("| history | obs dim | linear R^2 | MLP R^2 |\n|---|---|---|---|")
-    for row in measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates, cut):
+    for row in rows:
         print(f"| {row['history']} | {row['obs_dim']} | {row['linear_r2']:.3f} | {row['mlp_r2']:.3f} |")
 
 

@@ -1,5 +1,8 @@
 """--history H: the agent's own last H transitions in its observation (confounding.History), outside the confounder,
 so that it records nominal actions; cleared at episode starts; in every script; resumed exactly; its LQ gains."""
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -7,7 +10,7 @@ import pytest
 import experiment
 from confounding import LQ_ID, Confounder, History, make
 
-from conftest import TINY_FLAGS, read_summary, run_script
+from conftest import ROOT, TINY_FLAGS, read_summary, run_script
 from test_checkpoint import EXIT_INTERRUPTED, flags, interrupt, numbers
 
 
@@ -253,3 +256,13 @@ def test_history_info_measures_what_the_history_reveals_of_u():
     assert 0.1 < episodic[0]["mlp_r2"] < 0.7 and episodic[1]["mlp_r2"] > 0.9
     iid = history_info.measure(LQ_ID, Confounder("iid", std=0.5), 4000, [1], updates=500)
     assert abs(iid[0]["linear_r2"]) < 0.05 and iid[0]["mlp_r2"] < 0.05
+
+
+@pytest.mark.parametrize("env_id", ["Foo-v0", "CartPole-v1"], ids=["unknown", "discrete"])
+def test_history_info_rejects_bad_envs_in_one_line(env_id):
+    """Test that benchmark/history_info.py answers an unknown env id or a discrete action space with one line and a
+    non-zero exit, not a traceback."""
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "history_info.py"), "--env-id", env_id, "--steps", "200"],
+                         capture_output=True, text=True, timeout=120)
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode != 0 and len(lines) == 1 and lines[0].startswith("history_info.py: ")
