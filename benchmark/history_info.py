@@ -91,10 +91,10 @@ def mlp_r2(x_fit, u_fit, x_test, u_test, updates: int = 3000, seed: int = 0) -> 
 def measure(env_id: str, confounder: confounding.Confounder, steps: int, histories, seed: int = 0,
             updates: int = 3000, max_episode_steps: int | None = None) -> list[dict]:
     """One row per history length: its observation size and the held-out linear and MLP R^2 of u_t on it."""
-    x, u = rollout(env_id, confounder, steps, max(histories), seed, max_episode_steps)
-    env = confounding.make(env_id, confounding.Confounder("none"))
-    obs_dim, act_dim = env.observation_space.shape[0], int(np.prod(env.action_space.shape))
-    env.close()
+    longest = max(histories)
+    x, u = rollout(env_id, confounder, steps, longest, seed, max_episode_steps)
+    act_dim = u.shape[1]  # x has n + longest (n + m + 1) columns, u has m
+    obs_dim = (x.shape[1] - longest * (act_dim + 1)) // (longest + 1)
     cut = int(0.8 * len(x))
     rows = []
     for h in histories:
