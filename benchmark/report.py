@@ -561,7 +561,8 @@ FALLBACK_COLORS = ["#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182
 
 DISPLAY = {"sac": "SAC", "sac_qexec": "oracle (critic on a + u)", "oracle": "oracle (critic on a + u)",
            "dosac_qexec": "DoSAC, critic on a + u", "sac_qiv": "SAC, iv critic (u hidden)", "sac_h1": "SAC, history 1",
-           "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)"}
+           "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)",
+           "dosac_own": "DoSAC (its own width 512, lr 1e-3)"}
 
 
 def display(label):

@@ -494,6 +494,17 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert "runs/mujoco-map/logs/HalfCheetah-v4__iid_sac__1.log" in two[2]
 
 
+def test_every_map_method_has_a_figure_name_and_a_colour():
+    """Test that each method of the mujoco-map cells is named in words on the figures (report.DISPLAY) and has a
+    fixed colour of its own (METHOD_COLORS), so no panel falls back to a cell label or a borrowed colour."""
+    from benchmark import sweep as sweep_py
+
+    methods = {report_py.split_label(label)[1] for label in sweep_py.mujoco_map_cells()}
+    assert {"sac", "oracle", "sac_h16", "dosac_own"} <= methods
+    assert all(report_py.display(f"episodic_{m}") != m for m in methods), methods - set(report_py.DISPLAY)
+    assert all(m in report_py.METHOD_COLORS for m in methods), methods - set(report_py.METHOD_COLORS)
+
+
 def test_difference_in_differences_and_its_table(tmp_path):
     """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
     is Welch's (centred on it, half-width t_0.975 standard errors at the Welch-Satterthwaite degrees of freedom),
