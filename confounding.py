@@ -265,6 +265,17 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
 # --------------------------------------------------------------------------------------------------------------
 
 
+def state_dim(obs_dim: int, act_dim: int, history: int) -> int:
+    """The size n of the state o_t that heads a ``History(length=history)`` observation of ``obs_dim`` columns
+    (``obs_dim = n + history (n + act_dim + 1)``).
+
+    Example:
+        >>> state_dim(25, 2, 1), state_dim(11, 2, 0)
+        (11, 11)
+    """
+    return (obs_dim - history * (act_dim + 1)) // (history + 1)
+
+
 class ConfoundedLQEnv(gym.Env):
     """``s_{t+1} = s_t + beta (a_t + u_t) + sigma_w w_t``, ``r_t = -|s_{t+1}|^2``, u_t an AR(1) confounder hidden
     from the agent (only in ``info["u"]``), s_0 ~ N(0, I), 50 steps (the ``ConfoundedLQ-v0`` time limit). rho = 1

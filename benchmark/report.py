@@ -539,11 +539,13 @@ METHOD_COLORS = {"sac": "#1f77b4", "oracle": "#2ca02c", "sac_qexec": "#2ca02c", 
                  "dosac": "#ff7f0e", "dosac_own": "#ffbb78", "dosac_shuffled": "#8c564b", "dosac_buffer": "#e377c2",
                  "dosac_buffer_k4": "#7f7f7f", "dosac_buffer_bdexec": "#bcbd22", "dosac_qexec": "#17becf",
                  "dosac_qiv": "#c49c94", "sac_h1": "#9467bd", "sac_h4": "#5b2c83", "sac_h16": "#c5b0d5",
+                 "sac_h1_model": "#e7298a",
                  "sac_trained_clean": "#000000", "sac_paper_hp": "#aec7e8", "td3": "#98df8a", "ddpg": "#ff9896",
                  "ppo": "#dbdb8d", "rpo": "#9edae5", "ace": "#f7b6d2"}
 # the methods a panel of curves shows first (at most PANEL_METHODS; the report's tables have every one)
-PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h4", "sac_qiv", "dosac", "sac_h16", "dosac_own",
-               "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer", "dosac_buffer_k4"]
+PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h4", "sac_qiv", "dosac", "sac_h16",
+               "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
+               "dosac_buffer_k4"]
 PANEL_METHODS = 6
 SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iid|ar1|episodic|none)_(.+)$")
 
@@ -562,7 +564,8 @@ FALLBACK_COLORS = ["#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182
 DISPLAY = {"sac": "SAC", "sac_qexec": "oracle (critic on a + u)", "oracle": "oracle (critic on a + u)",
            "dosac_qexec": "DoSAC, critic on a + u", "sac_qiv": "SAC, iv critic (u hidden)", "sac_h1": "SAC, history 1",
            "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)",
-           "dosac_own": "DoSAC (its own width 512, lr 1e-3)"}
+           "dosac_own": "DoSAC (its own width 512, lr 1e-3)",
+           "sac_h1_model": "SAC, history 1, next-state loss"}
 
 
 def display(label):

@@ -118,6 +118,7 @@ def mujoco_map_cells():
     methods = {"sac": ("sac", []), "oracle": ("sac", ["--critic-action", "executed"]),
                "sac_h1": ("sac", ["--history", "1"]), "sac_h4": ("sac", ["--history", "4"]),
                "sac_h16": ("sac", ["--history", "16"]), "sac_qiv": ("sac", ["--critic-action", "iv"]),
+               "sac_h1_model": ("sac", ["--history", "1", "--model-loss", "1"]),  # untuned weight 1
                "dosac": ("dosac", []),  # paper mode at SAC's width and learning rates (same)
                "dosac_own": ("dosac", ["--hidden-dim", "512", "--policy-lr", "1e-3", "--q-lr", "1e-3"])}
     return {f"{c}_{m}": (None, algo, [*same, *MAP_CONFOUNDERS[c], *flags])

@@ -480,13 +480,14 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
     (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert lines[0] == "mujoco-map: 24 runs, 0 already done, 24 to run"
+    assert lines[0] == "mujoco-map: 27 runs, 0 already done, 27 to run"
     assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line and "--confounder-std 0.5" in line
                for line in lines[1:])
     oracle = next(line for line in lines if "--exp-name episodic_oracle " in line)
     assert "--confounder episodic --critic-action executed" in oracle
     assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in lines if "--exp-name ar1_sac " in line)
     assert "--history 16" in next(line for line in lines if "--exp-name iid_sac_h16 " in line)
+    assert "--history 1 --model-loss 1" in next(line for line in lines if "--exp-name episodic_sac_h1_model " in line)
     two = sweep("--experiment", "mujoco-map", "--env-ids", "Reacher-v4", "HalfCheetah-v4", "--cells", "iid_sac",
                 "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert two[0] == "mujoco-map: 2 runs, 0 already done, 2 to run"
