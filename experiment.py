@@ -256,6 +256,8 @@ def _check_args(args) -> None:
         raise UsageError(f"--iv-lags must be >= 0 and --iv-frequency >= 1, got {args.iv_lags}, {args.iv_frequency}")
     if args.history < 0:
         raise UsageError(f"--history must be >= 0 (0: a memoryless agent), got {args.history}")
+    if not getattr(args, "model_loss", 0.0) >= 0:  # also NaN
+        raise UsageError(f"--model-loss must be >= 0 (0: off), got {args.model_loss}")
     if args.eval_frequency < 0:
         raise UsageError(f"--eval-frequency must be >= 0 (0 turns periodic evaluation off), got {args.eval_frequency}")
     if hasattr(args, "learning_starts") and args.learning_starts >= args.total_timesteps:

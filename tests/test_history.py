@@ -151,11 +151,13 @@ def test_every_script_trains_and_evaluates_with_history(script, tmp_path):
     assert np.isfinite(summary["eval"]["clean"]["mean"]) and np.isfinite(summary["eval"]["confounded"]["mean"])
 
 
-def test_history_run_resumes_to_identical_numbers(tmp_path):
+@pytest.mark.parametrize("extra", [[], ["--model-loss", "1"]])
+def test_history_run_resumes_to_identical_numbers(extra, tmp_path):
     """Test that a --history run stopped by SIGTERM resumes to the numbers of an uninterrupted one: the wrapper's
-    past transitions are in the checkpoint (without them the resumed episode would see an empty history)."""
+    past transitions are in the checkpoint (without them the resumed episode would see an empty history), and so
+    are the critics' next-state heads of --model-loss."""
     script = "sac_continuous_action.py"
-    args = [*flags(script), "--history", "3"]
+    args = [*flags(script), "--history", "3", *extra]
     run_script(script, *args, "--run-name", "straight", cwd=tmp_path)
     rc, err = interrupt(script, args, "run", tmp_path)
     assert rc == EXIT_INTERRUPTED, err
@@ -266,3 +268,72 @@ def test_history_info_rejects_bad_envs_in_one_line(env_id):
                          capture_output=True, text=True, timeout=120)
     lines = [line for line in out.stderr.splitlines() if line.strip()]
     assert out.returncode != 0 and len(lines) == 1 and lines[0].startswith("history_info.py: ")
+
+
+def critics_for(obs_dim, hidden=64, model_dim=1):
+    """sac_continuous_action's actor and four critics (qf1, qf2 and their targets) for a 1-D action in [-1, 1]."""
+    import types
+
+    import torch
+
+    import sac_continuous_action as sac
+
+    env = types.SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,)),
+                                single_action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
+    torch.manual_seed(0)
+    return sac.Actor(env, hidden), [sac.SoftQNetwork(env, hidden, model_dim) for _ in range(4)]
+
+
+def test_model_loss_adds_the_next_state_error_scaled_by_its_variance():
+    """Test that --model-loss w adds w times both heads' mean squared error on the change of the state columns
+    (o_{t+1} - o_t, the first state_dim of a --history observation) over the batch variance of that change, leaves
+    the TD terms as they are, and that without it the loss is the two TD terms and no head is read."""
+    import torch
+    import torch.nn.functional as F
+
+    import sac_continuous_action as sac
+
+    g = torch.Generator().manual_seed(0)
+    obs, next_obs = torch.randn(64, 4, generator=g), torch.randn(64, 4, generator=g)
+    data = [obs, torch.rand(64, 1, generator=g) * 2 - 1, next_obs, torch.zeros(64, 1), torch.randn(64, 1, generator=g)]
+    actor, qfs = critics_for(4)
+    eps, alpha = torch.randn(64, 1, generator=g), torch.tensor(0.2)
+    plain = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps)
+    assert plain[5] is None and torch.allclose(plain[0], plain[1] + plain[2])
+    out = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, 0.5, 1)
+    delta = next_obs[:, :1] - obs[:, :1]
+    error = sum(F.mse_loss(q(obs, data[1], True)[1], delta) for q in qfs[:2]) / (2 * delta.var(0).mean())
+    assert torch.allclose(out[5], error)
+    assert torch.allclose(out[0], out[1] + out[2] + 0.5 * error)
+    assert torch.allclose(out[1], plain[1]) and torch.allclose(out[2], plain[2])
+
+
+def test_model_loss_makes_the_critic_features_infer_u_from_the_history():
+    """Test that the next-state head, trained through the critics' own update, predicts o_{t+1} - o_t = a_t + u_t
+    from a history that reveals an episodic u_t (x_t - x_{t-1} - a_{t-1}; the error falls near 0), and stays at the
+    share of u the state alone leaves unexplained without it: the features learn u only through this loss."""
+    import torch
+
+    import sac_continuous_action as sac
+
+    def held_out_error(history):
+        g = torch.Generator().manual_seed(1)
+        n = 4000
+        u, x_prev = 0.5 * torch.randn(n, 1, generator=g), torch.randn(n, 1, generator=g)
+        a_prev, a = (2 * torch.rand(n, 1, generator=g) - 1 for _ in range(2))
+        x = x_prev + a_prev + u
+        obs = torch.cat([x, x_prev, a_prev, torch.ones(n, 1)], 1)[:, : 1 + 3 * history]
+        next_obs = torch.cat([x + a + u, x, a, torch.ones(n, 1)], 1)[:, : 1 + 3 * history]
+        data = [obs, a, next_obs, torch.zeros(n, 1), -x.pow(2)]
+        actor, qfs = critics_for(obs.shape[1])
+        opt = torch.optim.Adam([*qfs[0].parameters(), *qfs[1].parameters()], lr=1e-3)
+        for _ in range(300):
+            idx = torch.randint(3000, (256,), generator=g)
+            sac.update_critics(actor, *qfs, opt, torch.tensor(0.2), 0.99, [d[idx] for d in data],
+                               torch.randn(256, 1, generator=g), model=(1.0, 1))
+        with torch.no_grad():
+            return sac.critic_loss(actor, *qfs, torch.tensor(0.2), 0.99, *[d[3000:] for d in data],
+                                   torch.randn(1000, 1, generator=g), 1.0, 1)[5].item()
+
+    with_history, without = held_out_error(1), held_out_error(0)
+    assert with_history < 0.05 < 0.3 < without, (with_history, without)
