@@ -94,7 +94,7 @@ def measure(env_id: str, confounder: confounding.Confounder, steps: int, histori
     longest = max(histories)
     x, u = rollout(env_id, confounder, steps, longest, seed, max_episode_steps)
     act_dim = u.shape[1]  # x has n + longest (n + m + 1) columns, u has m
-    obs_dim = (x.shape[1] - longest * (act_dim + 1)) // (longest + 1)
+    obs_dim = confounding.state_dim(x.shape[1], act_dim, longest)
     cut = int(0.8 * len(x))
     rows = []
     for h in histories:
