@@ -260,11 +260,6 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._observation(obs), reward, terminated, truncated, info
 
 
-# --------------------------------------------------------------------------------------------------------------
-# The known-answer environment (method notes, section 5)
-# --------------------------------------------------------------------------------------------------------------
-
-
 def state_dim(obs_dim: int, act_dim: int, history: int) -> int:
     """The size n of the state o_t that heads a ``History(length=history)`` observation of ``obs_dim`` columns
     (``obs_dim = n + history (n + act_dim + 1)``).
@@ -274,6 +269,11 @@ def state_dim(obs_dim: int, act_dim: int, history: int) -> int:
         (11, 11)
     """
     return (obs_dim - history * (act_dim + 1)) // (history + 1)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The known-answer environment (method notes, section 5)
+# --------------------------------------------------------------------------------------------------------------
 
 
 class ConfoundedLQEnv(gym.Env):
