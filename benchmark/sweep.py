@@ -62,6 +62,7 @@ def lq_cells():
         "dosac_qiv": ("dosac", ["--critic-action", "iv"]),
         "sac_h1": ("sac", ["--history", "1"]),  # the agent's own last transition(s) observed, u hidden (issue 25)
         "sac_h4": ("sac", ["--history", "4"]),
+        "sac_h1_model": ("sac", ["--history", "1", "--model-loss", "1"]),  # and a next-state head on the critics
     }
     ar1 = ["--confounder", "ar1", "--confounder-rho"]
     settings = {  # label: (confounder flags, gamma, methods)
@@ -70,7 +71,7 @@ def lq_cells():
         "rho0.8_g0.9": ([*ar1, "0.8"], "0.9", ["sac", "dosac", "dosac_buffer_bdexec", "sac_qexec"]),
         "rho0.5_g0": ([*ar1, "0.5"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv"]),
         "episodic_g0": (["--confounder", "episodic"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv",
-                                                             "sac_h1", "sac_h4"]),
+                                                             "sac_h1", "sac_h4", "sac_h1_model"]),
     }
     cells = {}
     for setting, (confounder, gamma, names) in settings.items():

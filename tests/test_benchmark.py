@@ -323,13 +323,15 @@ def test_confounded_lq_experiment_cells(tmp_path):
     proc = sweep("--experiment", "confounded-lq", "--seeds", "1", "2", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[0] == "confounded-lq: 62 runs, 0 already done, 62 to run"
+    assert lines[0] == "confounded-lq: 66 runs, 0 already done, 66 to run"
     qexec = [line for line in lines if "--exp-name rho0.8_g0_sac_qexec " in line]
     assert len(qexec) == 2 and "sac_continuous_action.py --env-id ConfoundedLQ-v0" in qexec[0]
     assert "--critic-action executed" in qexec[0] and "--confounder-rho 0.8 --gamma 0" in qexec[0]
     assert all("--total-timesteps 12000" in line for line in lines[1:])
     qiv = next(line for line in lines if "--exp-name episodic_g0_sac_qiv " in line)
     assert "--confounder episodic --gamma 0 --critic-action iv" in qiv and "--confounder-rho" not in qiv
+    model = next(line for line in lines if "--exp-name rho0.8_g0_sac_h1_model " in line)
+    assert "--confounder-rho 0.8 --gamma 0 --history 1 --model-loss 1" in model
     picked = sweep("--experiment", "confounded-lq", "--cells", "rho0_g0_sac", "--seeds", "1", "--dry-run", cwd=tmp_path)
     assert picked.stdout.splitlines()[0] == "confounded-lq: 1 runs, 0 already done, 1 to run"
     bad = sweep("--experiment", "confounded-lq", "--cells", "rho9_sac", "--dry-run", cwd=tmp_path)
