@@ -95,6 +95,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""
     iv_frequency: int = 1000
     """--critic-action iv: steps between refits of the two-stage least squares (its moments span the whole run)"""
+    model_loss: float = 0.0
+    """weight of an auxiliary loss on the critics: a linear head on their hidden features predicts the next state's
+    change o_{t+1} - o_t, so that the features must infer u from what the agent saw (--history), which the TD
+    target alone hardly teaches (docs/confounders.md); 0: off, as in the paper"""
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0):
@@ -113,20 +117,22 @@ def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0):
 
 # ALGO LOGIC: initialize agent here:
 class SoftQNetwork(nn.Module):  # Q_psi(s, a), as in SAC
-    def __init__(self, env, hidden_dim=256):
+    def __init__(self, env, hidden_dim=256, model_dim=0):
         super().__init__()
         n_in = np.array(env.single_observation_space.shape).prod() + np.prod(env.single_action_space.shape)
         self.fc1 = nn.Linear(n_in, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, 1)
+        self.fc_model = nn.Linear(hidden_dim, model_dim) if model_dim else None  # --model-loss: o_{t+1} - o_t
 
-    def forward(self, x, a):
+    def forward(self, x, a, model=False):
+        """Q(x, a); with ``model`` also the next-state head's prediction from the same features."""
         x = torch.cat([x, a], 1)
         x = F.relu(self.fc1(x), inplace=True)  # in place: a Linear's backward does not need its output
         x = F.relu(self.fc2(x), inplace=True)
-        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layer stays fp32
-            x = self.fc3(x.float())
-        return x
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layers stay fp32
+            q = self.fc3(x.float())
+            return (q, self.fc_model(x.float())) if model else q
 
 
 LOG_STD_MAX = 2
@@ -317,9 +323,18 @@ def next_past(obs, next_obs, backdoor_actions, terminations, truncations):
 
 
 def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_actions, b_next_obs, b_dones,
-                b_rewards, eps, z_next):
+                b_rewards, eps, z_next, model_loss=0.0, state_dim=0):
     """Soft Bellman residuals of both critics; eps is the N(0, 1) draw of the next actions, z_next (K+1, B, z_dim) the
-    pseudo-pasts of the next states."""
+    pseudo-pasts of the next states. With ``model_loss`` the loss adds that weight times both next-state heads'
+    squared error on o_{t+1} - o_t (the first ``state_dim`` columns), divided by the batch's variance of it (so 1 is
+    no better than its mean); that error is returned."""
+    if model_loss:
+        delta = b_next_obs[:, :state_dim] - b_obs[:, :state_dim]  # a terminal row's next_obs is its true last one
+        (qf1_a_values, model1), (qf2_a_values, model2) = qf1(b_obs, b_actions, True), qf2(b_obs, b_actions, True)
+        scale = delta.var(0).mean().clamp_min(1e-8)
+        model_error = (F.mse_loss(model1, delta) + F.mse_loss(model2, delta)) / (2 * scale)
+    else:
+        qf1_a_values, qf2_a_values, model_error = qf1(b_obs, b_actions), qf2(b_obs, b_actions), None
     with torch.no_grad():
         # target r + gamma (1 - d) [min Q'(s', a') - alpha log pi(a' | do(s'))], a' drawn by Alg. 1
         next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, z_next[0], z_next[1:] if len(z_next) > 1 else None, eps)
@@ -328,11 +343,11 @@ def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_
         min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
         next_q_value = b_rewards.flatten() + (1 - b_dones.flatten()) * gamma * (min_qf_next_target).view(-1)
 
-    qf1_a_values = qf1(b_obs, b_actions).view(-1)
-    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    qf1_a_values, qf2_a_values = qf1_a_values.view(-1), qf2_a_values.view(-1)
     qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
     qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
-    return qf1_loss + qf2_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values
+    qf_loss = qf1_loss + qf2_loss + (model_loss * model_error if model_loss else 0.0)
+    return qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values, model_error
 
 
 def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z):
@@ -345,12 +360,14 @@ def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps, z):
     return ((alpha * log_pi) - min_qf_pi).mean(), log_pi.detach()
 
 
-def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, z_next, bf16=False):
+def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, z_next, bf16=False,
+                   model=(0.0, 0)):
     """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
-    data = (obs, actions, next_obs, dones, rewards). bf16: the loss's hidden layers in bf16 under autocast (fp32
-    weights, heads, losses and targets; each weight cast once per step). Returns the loss terms and Q-values."""
+    data = (obs, actions, next_obs, dones, rewards); model = (--model-loss, state_dim). bf16: the loss's hidden
+    layers in bf16 under autocast (fp32 weights, heads, losses and targets; each weight cast once per step). Returns
+    the loss terms, Q-values and the next-state error (None without --model-loss)."""
     with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
-        out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, z_next)
+        out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, z_next, *model)
     q_optimizer.zero_grad()
     out[0].backward()
     q_optimizer.step()
@@ -449,12 +466,15 @@ if __name__ == "__main__":
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
 
+    state_dim = confounding.state_dim(obs_dim, act_dim, args.history)  # o_t, without the history's columns
+    model_dim = state_dim if args.model_loss else 0
+
     actor = InterventionalActor(envs, args.hidden_dim).to(device)
     reconstructor = Reconstructor(envs, args.hidden_dim).to(device)
-    qf1 = SoftQNetwork(envs, args.hidden_dim).to(device)
-    qf2 = SoftQNetwork(envs, args.hidden_dim).to(device)
-    qf1_target = SoftQNetwork(envs, args.hidden_dim).to(device)
-    qf2_target = SoftQNetwork(envs, args.hidden_dim).to(device)
+    qf1 = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
+    qf2 = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
+    qf1_target = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
+    qf2_target = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
     q_params = list(qf1.parameters()) + list(qf2.parameters())  # a list: it is iterated more than once
@@ -567,10 +587,10 @@ if __name__ == "__main__":
                 nominal, data[1] = data[1], iv.executed(data[0], data[1], data[2])
             reconstructor_nll = update_reconstructor(reconstructor, recon_optimizer, b_obs,
                                                      torch.cat([b_prev_obs, b_prev_actions], 1), b_has_prev, bf16)
-            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values = update_critics(
+            qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values, model_error = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data[:5],
                 torch.randn(args.batch_size, act_dim, device=device),
-                sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1), bf16)
+                sample_z(args.z_source, reconstructor, rb, b_next_obs, K + 1), bf16, (args.model_loss, state_dim))
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(
@@ -593,7 +613,7 @@ if __name__ == "__main__":
                 writer.add_scalar("losses/qf2_values", qf2_a_values.mean().item(), global_step)
                 writer.add_scalar("losses/qf1_loss", qf1_loss.item(), global_step)
                 writer.add_scalar("losses/qf2_loss", qf2_loss.item(), global_step)
-                writer.add_scalar("losses/qf_loss", qf_loss.item() / 2.0, global_step)
+                writer.add_scalar("losses/qf_loss", (qf1_loss + qf2_loss).item() / 2.0, global_step)
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), global_step)
                 writer.add_scalar("losses/alpha", alpha.item(), global_step)
                 writer.add_scalar("losses/reconstructor_nll", reconstructor_nll.item(), global_step)
@@ -603,6 +623,8 @@ if __name__ == "__main__":
                     writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
                 if iv is not None:  # the spread of the estimated u = a~ - a (the confounder's std, when exact)
                     writer.add_scalar("losses/iv_u_std", (data[1] - nominal).std().item(), global_step)
+                if model_error is not None:  # --model-loss: the heads' error, as a share of the change's variance
+                    writer.add_scalar("losses/model_error", model_error.item(), global_step)
 
         if args.eval_frequency and (global_step + args.num_envs) // args.eval_frequency > global_step // args.eval_frequency:
             experiment.periodic_evaluation(policy, args, writer, global_step + args.num_envs, eval_history,

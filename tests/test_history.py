@@ -2,15 +2,19 @@
 so that it records nominal actions; cleared at episode starts; in every script; resumed exactly; its LQ gains."""
 import subprocess
 import sys
+import types
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
+import dosac_continuous_action as dosac
 import experiment
+import sac_continuous_action as sac
 from confounding import LQ_ID, Confounder, History, make
 
-from conftest import ROOT, TINY_FLAGS, read_summary, run_script
+from conftest import ROOT, TINY_FLAGS, read_summary, run_script, scalar_tags
 from test_checkpoint import EXIT_INTERRUPTED, flags, interrupt, numbers
 
 
@@ -151,14 +155,16 @@ def test_every_script_trains_and_evaluates_with_history(script, tmp_path):
     assert np.isfinite(summary["eval"]["clean"]["mean"]) and np.isfinite(summary["eval"]["confounded"]["mean"])
 
 
-@pytest.mark.parametrize("extra", [[], ["--model-loss", "1"]])
-def test_history_run_resumes_to_identical_numbers(extra, tmp_path):
+@pytest.mark.parametrize("script, extra", [("sac_continuous_action.py", []),
+                                           ("sac_continuous_action.py", ["--model-loss", "1"]),
+                                           ("dosac_continuous_action.py", ["--model-loss", "1"])])
+def test_history_run_resumes_to_identical_numbers(script, extra, tmp_path):
     """Test that a --history run stopped by SIGTERM resumes to the numbers of an uninterrupted one: the wrapper's
     past transitions are in the checkpoint (without them the resumed episode would see an empty history), and so
-    are the critics' next-state heads of --model-loss."""
-    script = "sac_continuous_action.py"
+    are the critics' next-state heads of --model-loss (whose error is logged as losses/model_error)."""
     args = [*flags(script), "--history", "3", *extra]
     run_script(script, *args, "--run-name", "straight", cwd=tmp_path)
+    assert ("losses/model_error" in scalar_tags(tmp_path, "straight")) == bool(extra)
     rc, err = interrupt(script, args, "run", tmp_path)
     assert rc == EXIT_INTERRUPTED, err
     proc = run_script(script, *args, "--run-name", "run", cwd=tmp_path)
@@ -270,37 +276,32 @@ def test_history_info_rejects_bad_envs_in_one_line(env_id):
     assert out.returncode != 0 and len(lines) == 1 and lines[0].startswith("history_info.py: ")
 
 
-def critics_for(obs_dim, hidden=64, model_dim=1):
-    """sac_continuous_action's actor and four critics (qf1, qf2 and their targets) for a 1-D action in [-1, 1]."""
-    import types
-
-    import torch
-
-    import sac_continuous_action as sac
-
+def critics_for(obs_dim, hidden=64, model_dim=1, script=sac):
+    """A script's actor and four critics (qf1, qf2 and their targets) for a 1-D action in [-1, 1]."""
     env = types.SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,)),
                                 single_action_space=gym.spaces.Box(-1.0, 1.0, (1,)))
     torch.manual_seed(0)
-    return sac.Actor(env, hidden), [sac.SoftQNetwork(env, hidden, model_dim) for _ in range(4)]
+    actor = (script.Actor if script is sac else script.InterventionalActor)(env, hidden)
+    return actor, [script.SoftQNetwork(env, hidden, model_dim) for _ in range(4)]
 
 
-def test_model_loss_adds_the_next_state_error_scaled_by_its_variance():
+@pytest.mark.parametrize("script", [sac, dosac], ids=["sac", "dosac"])
+def test_model_loss_adds_the_next_state_error_scaled_by_its_variance(script):
     """Test that --model-loss w adds w times both heads' mean squared error on the change of the state columns
     (o_{t+1} - o_t, the first state_dim of a --history observation) over the batch variance of that change, leaves
-    the TD terms as they are, and that without it the loss is the two TD terms and no head is read."""
-    import torch
+    the TD terms as they are, and that without it the loss is the two TD terms and no head is read; in SAC and in
+    DoSAC (there with the next states' pseudo-pasts z, K = 0)."""
     import torch.nn.functional as F
-
-    import sac_continuous_action as sac
 
     g = torch.Generator().manual_seed(0)
     obs, next_obs = torch.randn(64, 4, generator=g), torch.randn(64, 4, generator=g)
     data = [obs, torch.rand(64, 1, generator=g) * 2 - 1, next_obs, torch.zeros(64, 1), torch.randn(64, 1, generator=g)]
-    actor, qfs = critics_for(4)
+    actor, qfs = critics_for(4, script=script)
     eps, alpha = torch.randn(64, 1, generator=g), torch.tensor(0.2)
-    plain = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps)
+    z_next = [] if script is sac else [torch.randn(1, 64, 5, generator=g)]  # z = (s_{t-1}, a_{t-1})
+    plain = script.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, *z_next)
     assert plain[5] is None and torch.allclose(plain[0], plain[1] + plain[2])
-    out = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, 0.5, 1)
+    out = script.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, *z_next, 0.5, 1)
     delta = next_obs[:, :1] - obs[:, :1]
     error = sum(F.mse_loss(q(obs, data[1], True)[1], delta) for q in qfs[:2]) / (2 * delta.var(0).mean())
     assert torch.allclose(out[5], error)
@@ -312,10 +313,6 @@ def test_model_loss_makes_the_critic_features_infer_u_from_the_history():
     """Test that the next-state head, trained through the critics' own update, predicts o_{t+1} - o_t = a_t + u_t
     from a history that reveals an episodic u_t (x_t - x_{t-1} - a_{t-1}; the error falls near 0), and stays at the
     share of u the state alone leaves unexplained without it: the features learn u only through this loss."""
-    import torch
-
-    import sac_continuous_action as sac
-
     def held_out_error(history):
         g = torch.Generator().manual_seed(1)
         n = 4000

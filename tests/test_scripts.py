@@ -138,7 +138,8 @@ CASES += [(script, ["--critic-action", "iv"], "--critic-action iv is implemented
 PRECISION = ("sac_continuous_action.py", "dosac_continuous_action.py", "td3_continuous_action.py",
              "ddpg_continuous_action.py", "ace_continuous_action.py")
 CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16, auto") for script in PRECISION]
-CASES += [("sac_continuous_action.py", ["--model-loss", "-1"], "--model-loss must be >= 0")]
+CASES += [(script, ["--model-loss", "-1"], "--model-loss must be >= 0")
+          for script in ("sac_continuous_action.py", "dosac_continuous_action.py")]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
