@@ -613,7 +613,8 @@ def cell_plots(table_cells, out):
     colors = palette(list(lq))
     by_setting = {st: [m for m in lq if split_label(m)[0] == st] for st in settings}
     defined = [st for st in settings if any(abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) >= 0.1 for m in by_setting[st])]
-    fig, axes = plt.subplots(1, len(defined), figsize=(3.2 * len(defined), 4.2), squeeze=False, sharex=True)
+    width = max(3.2 * len(defined), 5.5)  # one panel still has room for the title
+    fig, axes = plt.subplots(1, len(defined), figsize=(width, 4.2), squeeze=False, sharex=True)
     for ax, st in zip(axes[0], defined):  # lambda is undefined where nothing is confounded (k_obs = k_do)
         names = in_panel_order(by_setting[st])
         for y, m in enumerate(names):
