@@ -334,3 +334,27 @@ def test_model_loss_makes_the_critic_features_infer_u_from_the_history():
 
     with_history, without = held_out_error(1), held_out_error(0)
     assert with_history < 0.05 < 0.3 < without, (with_history, without)
+
+
+def test_lq_history_gains_split_the_first_step_from_a_full_history(tmp_path):
+    """Test that benchmark/lq_history_gains.py reads the gain of a policy that infers u from its last transition
+    where it is used: the optimal H = 1 policy under AR(1) rho 0.8, a = -(1 + rho) s_t + rho (s_{t-1} + a_{t-1}),
+    acts as a = -s_t given a clean past (gain 1) and as a = -1.8 s_t at an episode's first step (an empty past),
+    and a memoryless a = -1.3 s has gain 1.3 in both; a run folder without a saved model is one line."""
+    sys.path.insert(0, str(ROOT / "benchmark"))
+    import lq_history_gains
+
+    def optimal(x):
+        return -1.8 * x[:, :1] + 0.8 * (x[:, 1:2] + x[:, 2:3])
+
+    k = lq_history_gains.split_gains(optimal, history=1, episodes=50)
+    assert k["full_history"] == pytest.approx(1.0, abs=1e-4) and k["first_step"] == pytest.approx(1.8, abs=1e-4)
+    assert 1.0 < k["rollouts"] < 1.8  # the report's k_hat mixes the two
+    k = lq_history_gains.split_gains(lambda x: -1.3 * x[:, :1], history=2, episodes=50)
+    assert all(v == pytest.approx(1.3, abs=1e-4) for v in k.values())
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text('{"args": {"env_id": "ConfoundedLQ-v0", "history": 1}}')
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "lq_history_gains.py"), str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=120)
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode != 0 and len(lines) == 1 and "--save-model" in lines[0], out.stderr

@@ -1,0 +1,97 @@
+"""Where the ConfoundedLQ-v0 gain of a ``--history H`` agent comes from. The report's k_hat is the slope of the
+deterministic action on s_t over clean rollouts (``experiment.lq_rollout_gains``); a good gain drives s to about 0
+in one step, so that slope is set mostly by an episode's first steps, where the history is empty or partial. This
+splits it: the gain at the first step (no past: u_0 is independent of s_0, so k_do = 1 is right there too) and the
+gain with a full clean history (H steps of uniform random actions without noise, so the past reveals u = 0). Each
+with lambda = (k - 1) / (k_obs - 1), k_obs the run's own.
+
+    python sac_continuous_action.py --env-id ConfoundedLQ-v0 --history 1 ... --save-model
+    python benchmark/lq_history_gains.py runs/RUN_NAME [runs/RUN_NAME ...]
+
+A run folder needs the ``summary.json`` and the ``.cleanrl_model`` (``--save-model``) of sac_continuous_action.py.
+"""
+import argparse
+import json
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import experiment  # noqa: E402
+import sac_continuous_action as sac  # noqa: E402
+from confounding import LQ_ID, Confounder, make  # noqa: E402
+
+
+def split_gains(policy, history: int, episodes: int = 200, seed: int = 0) -> dict:
+    """{"rollouts", "first_step", "full_history"}: minus the slope of ``policy``'s action on s_t over clean
+    rollouts (the report's k_hat for a run of seed ``seed``: its evaluation seeds), over the first observations of
+    ``episodes`` episodes (the same starts), and over observations reached after at least ``history`` clean steps
+    of uniform random actions."""
+    env = make(LQ_ID, Confounder("none"), history=history)
+    rng = np.random.default_rng(seed)
+    first, full = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + experiment.EVAL_SEED_OFFSET + i)
+        first.append(obs)
+        for t in range(history + 5):
+            obs, *_ = env.step(rng.uniform(-1.0, 1.0, size=env.action_space.shape).astype(np.float32))
+            if t + 1 >= history:
+                full.append(obs)
+    env.close()
+
+    def gain(rows):
+        rows = np.asarray(rows, dtype=np.float32)
+        return -float(np.polyfit(rows[:, 0], np.asarray(policy(rows))[:, 0], 1)[0])
+
+    return {"rollouts": experiment.lq_rollout_gains(policy, None, history, seed)[0], "first_step": gain(first),
+            "full_history": gain(full)}
+
+
+def load_policy(run: Path):
+    """The deterministic policy tanh(mean) of a run's saved actor, and the run's summary."""
+    summary = json.loads((run / "summary.json").read_text())
+    args = summary["args"]
+    if args.get("env_id") != LQ_ID:
+        raise ValueError(f"{run} is not a {LQ_ID} run (env id {args.get('env_id')})")
+    models = sorted(run.glob("*.cleanrl_model"))
+    if not models:
+        raise ValueError(f"{run} has no .cleanrl_model: run it with --save-model")
+    env = make(LQ_ID, Confounder("none"), history=args["history"])
+    space = types.SimpleNamespace(single_observation_space=env.observation_space, single_action_space=env.action_space)
+    actor = sac.Actor(space, args["hidden_dim"])
+    actor.load_state_dict(torch.load(models[0], weights_only=True)[0])
+
+    @torch.no_grad()
+    def policy(x):
+        mean, _ = actor(torch.as_tensor(x, dtype=torch.float32))
+        return (torch.tanh(mean) * actor.action_scale + actor.action_bias).numpy()
+
+    return policy, summary
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path, help="run folders (summary.json and a --save-model file)")
+    p.add_argument("--episodes", type=int, default=200, help="first steps and random clean histories to read")
+    a = p.parse_args()
+    if a.episodes < 2:
+        sys.exit("lq_history_gains.py: --episodes must be >= 2")
+    print("| run | H | k_obs | k_hat (report) | rollouts | first step | full clean history | lambda: report, first step, full |")
+    print("|---|---|---|---|---|---|---|---|")
+    for run in a.runs:
+        try:
+            policy, summary = load_policy(run)
+        except (OSError, ValueError, KeyError, RuntimeError) as e:
+            sys.exit(f"lq_history_gains.py: {e}")
+        lq, history = summary["lq"], summary["args"]["history"]
+        k = split_gains(policy, history, a.episodes, summary["args"]["seed"])
+        lam = [(x - 1.0) / (lq["k_obs"] - 1.0) for x in (lq["k_hat"], k["first_step"], k["full_history"])]
+        print(f"| {run.name} | {history} | {lq['k_obs']:.2f} | {lq['k_hat']:.3f} | {k['rollouts']:.3f} | "
+              f"{k['first_step']:.3f} | {k['full_history']:.3f} | {lam[0]:.2f}, {lam[1]:.2f}, {lam[2]:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
