@@ -3,7 +3,8 @@ deterministic action on s_t over clean rollouts (``experiment.lq_rollout_gains``
 in one step, so that slope is set mostly by an episode's first steps, where the history is empty or partial. This
 splits it: the gain at the first step (no past: u_0 is independent of s_0, so k_do = 1 is right there too) and the
 gain with a full clean history (H steps of uniform random actions without noise, so the past reveals u = 0). Each
-with lambda = (k - 1) / (k_obs - 1), k_obs the run's own.
+with lambda = (k - 1) / (k_obs - 1), k_obs the run's own; then per cell (the runs' --exp-name) the IQM of each
+lambda over its seeds with a 95% bootstrap interval.
 
     python sac_continuous_action.py --env-id ConfoundedLQ-v0 --history 1 ... --save-model
     python benchmark/lq_history_gains.py runs/RUN_NAME [runs/RUN_NAME ...]
@@ -21,6 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import experiment  # noqa: E402
+import report  # noqa: E402  (benchmark/report.py: the IQM and its interval, as in the report's lambda columns)
 import sac_continuous_action as sac  # noqa: E402
 from confounding import LQ_ID, Confounder, make  # noqa: E402
 
@@ -81,6 +83,7 @@ def main():
         sys.exit("lq_history_gains.py: --episodes must be >= 2")
     print("| run | H | k_obs | k_hat (report) | rollouts | first step | full clean history | lambda: report, first step, full |")
     print("|---|---|---|---|---|---|---|---|")
+    cells = {}
     for run in a.runs:
         try:
             policy, summary = load_policy(run)
@@ -89,8 +92,13 @@ def main():
         lq, history = summary["lq"], summary["args"]["history"]
         k = split_gains(policy, history, a.episodes, summary["args"]["seed"])
         lam = [(x - 1.0) / (lq["k_obs"] - 1.0) for x in (lq["k_hat"], k["first_step"], k["full_history"])]
+        cells.setdefault(summary["args"]["exp_name"], []).append(lam)
         print(f"| {run.name} | {history} | {lq['k_obs']:.2f} | {lq['k_hat']:.3f} | {k['rollouts']:.3f} | "
               f"{k['first_step']:.3f} | {k['full_history']:.3f} | {lam[0]:.2f}, {lam[1]:.2f}, {lam[2]:.2f} |")
+    print("\n| cell | seeds | lambda IQM [95% CI]: report | first step | full clean history |\n|---|---|---|---|---|")
+    for name, rows in sorted(cells.items()):
+        parts = [report.iqm_ci(col) for col in np.asarray(rows).T]
+        print(f"| {name} | {len(rows)} | " + " | ".join(f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in parts) + " |")
 
 
 if __name__ == "__main__":
