@@ -200,6 +200,9 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
 
+HISTORY_PADS = ("zero", "reset")
+
+
 class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Appends the agent's last ``length`` transitions to its observation:
     ``[o_t, (o_{t-1}, a_{t-1}, 1), ..., (o_{t-H}, a_{t-H}, 1)]``, a lag's block all zeros (its mask 0) before the
@@ -212,6 +215,13 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The observation space grows from ``n`` to ``n + H (n + m + 1)`` (m the action size). The state, ``past`` and
     ``last_obs``, is what ``checkpoints.py`` saves.
 
+    ``pad`` fills the blocks of a past not yet lived (their mask stays 0): ``"zero"``, zeros; ``"reset"``, the
+    episode's first observation with a zero action, as if the agent had stood still there before the episode (the
+    padding gymnasium's ``FrameStackObservation`` defaults to, repeating the reset observation). A network that
+    reads a zero block as a past infers from it the u that took o = 0, a = 0 to o_0, though u_0 is drawn
+    independently of o_0; a still past with a zero action implies none where the start is at rest (exactly on
+    ConfoundedLQ-v0, where it implies u_{-1} = 0).
+
     Example:
         >>> env = History(gym.make("Pendulum-v1"), length=2)
         >>> obs, _ = env.reset(seed=0)
@@ -220,9 +230,12 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> obs2 = env.step(np.array([0.5], dtype=np.float32))[0]
         >>> bool(np.allclose(obs2[3:8], [*obs[:3], 0.5, 1.0])), obs2[8:].tolist() == [0.0] * 5
         (True, True)
+        >>> obs = History(gym.make("Pendulum-v1"), length=2, pad="reset").reset(seed=0)[0]
+        >>> bool(np.allclose(obs[3:8], [*obs[:3], 0.0, 0.0]))
+        True
     """
 
-    def __init__(self, env: gym.Env, length: int = 1):
+    def __init__(self, env: gym.Env, length: int = 1, pad: str = "zero"):
         obs_space, act_space = env.observation_space, env.action_space
         if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
             raise ValueError(f"--history needs a 1-D Box observation space, got {obs_space}")
@@ -230,9 +243,11 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"--history needs a Box action space, got {type(act_space).__name__}")
         if length < 1:
             raise ValueError(f"History length must be >= 1, got {length}")
-        gym.utils.RecordConstructorArgs.__init__(self, length=length)
+        if pad not in HISTORY_PADS:
+            raise ValueError(f"--history-pad must be one of {', '.join(HISTORY_PADS)}, got {pad!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, length=length, pad=pad)
         gym.Wrapper.__init__(self, env)
-        self.length = length
+        self.length, self.pad = length, pad
         n, m = obs_space.shape[0], int(np.prod(act_space.shape))
         dtype = np.result_type(obs_space.dtype, np.float32)
         block_low = np.concatenate([obs_space.low, act_space.low.ravel(), [0.0]])
@@ -250,6 +265,8 @@ class History(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self.past[:] = 0.0
+        if self.pad == "reset":  # a still past: o_0 with a zero action, its mask 0
+            self.past[:, : len(self.last_obs)] = obs
         return self._observation(obs), info
 
     def step(self, action):
@@ -402,11 +419,13 @@ def lq_lambda(k_hat, k_do, k_obs) -> float:
 # --------------------------------------------------------------------------------------------------------------
 
 
-def make(env_id: str, confounder: Confounder, seed: int | None = None, history: int = 0, **kwargs) -> gym.Env:
+def make(env_id: str, confounder: Confounder, seed: int | None = None, history: int = 0, history_pad: str = "zero",
+         **kwargs) -> gym.Env:
     """``gym.make(env_id, **kwargs)`` with the confounder applied: the wrapper, or on ConfoundedLQ-v0 its own AR(1)
-    inside; with ``history`` H > 0, ``History`` around it (outside the confounder: it records nominal actions)."""
+    inside; with ``history`` H > 0, ``History`` around it (outside the confounder: it records nominal actions),
+    its empty past filled as ``history_pad`` says."""
     env = _make_confounded(env_id, confounder, seed, **kwargs)
-    return History(env, history) if history else env
+    return History(env, history, history_pad) if history else env
 
 
 def _make_confounded(env_id: str, confounder: Confounder, seed: int | None, **kwargs) -> gym.Env:

@@ -27,7 +27,7 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 
-from confounding import LQ_ID, Confounder, lq_lambda, lq_return, make
+from confounding import HISTORY_PADS, LQ_ID, Confounder, lq_lambda, lq_return, make
 
 __all__ = [
     "RunArgs",
@@ -115,6 +115,9 @@ class RunArgs:
     history: int = 0
     """the agent observes its last H transitions (observation, its own nominal action, a has-past mask) beside s_t,
     in training and evaluation (confounding.History, outside the confounder); 0: memoryless, as in the paper"""
+    history_pad: str = "zero"
+    """--history: what fills the past before an episode has one (its mask 0): zero; or reset, the first
+    observation with a zero action, a still past that implies no u (docs/confounders.md)"""
 
     # Evaluation (deterministic policy, raw returns, seeds disjoint from training's)
     eval_episodes: int = 10
@@ -256,6 +259,8 @@ def _check_args(args) -> None:
         raise UsageError(f"--iv-lags must be >= 0 and --iv-frequency >= 1, got {args.iv_lags}, {args.iv_frequency}")
     if args.history < 0:
         raise UsageError(f"--history must be >= 0 (0: a memoryless agent), got {args.history}")
+    if args.history_pad not in HISTORY_PADS:
+        raise UsageError(f"--history-pad must be one of {', '.join(HISTORY_PADS)}, got {args.history_pad!r}")
     if not getattr(args, "model_loss", 0.0) >= 0:  # also NaN
         raise UsageError(f"--model-loss must be >= 0 (0: off), got {args.model_loss}")
     if args.eval_frequency < 0:
@@ -283,7 +288,8 @@ def _check_args(args) -> None:
                          "these scripts need a continuous (Box) one")
     for evaluation in (False, True):
         try:
-            make(args.env_id, confounder_from_args(args, evaluation), seed=0, history=args.history).close()
+            make(args.env_id, confounder_from_args(args, evaluation), seed=0, history=args.history,
+                 history_pad=args.history_pad).close()
         except ValueError as e:
             raise UsageError(f"{'--eval-confounder' if evaluation else '--confounder'}: {e}") from None
 
@@ -302,7 +308,8 @@ critics where a script has two)."""
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes use seeds disjoint from training's, the same for every method
 
 
-def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int, history: int = 0) -> dict:
+def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int, seed: int, history: int = 0,
+             history_pad: str = "zero") -> dict:
     """Runs ``episodes`` episodes of ``policy`` on ``env_id`` under ``confounder`` and returns their raw returns.
 
     Episode i is reset with seed ``seed + EVAL_SEED_OFFSET + i`` (the confounder too), so clean and confounded
@@ -311,7 +318,7 @@ def evaluate(policy: Policy, env_id: str, confounder: Confounder, episodes: int,
     them with its frozen training statistics), with its last ``history`` transitions where it was trained with them,
     and the returns are the environment's own rewards.
     """
-    env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder, history=history))
+    env = gym.wrappers.RecordEpisodeStatistics(make(env_id, confounder, history=history, history_pad=history_pad))
     low, high = env.action_space.low, env.action_space.high
     returns, lengths = [], []
     for i in range(episodes):
@@ -335,11 +342,12 @@ def periodic_evaluation(policy: Policy, args, writer, global_step: int, history:
     ``lq_gains``), so that their convergence shows in TensorBoard and in the summary's ``periodic`` list."""
     point = {"step": int(global_step)}
     for name, confounder in (("clean", Confounder("none")), ("confounded", confounder_from_args(args, True))):
-        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history)
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history,
+                          args.history_pad)
         writer.add_scalar(f"eval/episodic_return_{name}", result["mean"], global_step)
         point[name] = result["mean"]
     if args.env_id == LQ_ID and envs is not None:
-        gains = lq_gains(policy, critic, envs, args.history, args.seed)
+        gains = lq_gains(policy, critic, envs, args.history, args.seed, args.history_pad)
         for key in ("k_hat", "k_critic", "lambda", "lambda_critic"):
             if gains.get(key) is not None and math.isfinite(gains[key]):
                 writer.add_scalar(f"lq/{key}", gains[key], global_step)
@@ -358,8 +366,10 @@ def final_evaluation(policy: Policy, args) -> dict:
     at each of ``--eval-confounder-probs``). Each entry names its value as ``confounder_{std,horizon,prob}``."""
     confounder = confounder_from_args(args, evaluation=True)
     out = {
-        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed, args.history),
-        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history),
+        "clean": evaluate(policy, args.env_id, Confounder("none"), args.eval_episodes, args.seed, args.history,
+                          args.history_pad),
+        "confounded": evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history,
+                               args.history_pad),
         "confounder": _describe(confounder),
         "train_confounder": _describe(confounder_from_args(args)),
     }
@@ -370,7 +380,8 @@ def final_evaluation(policy: Policy, args) -> dict:
         out[key] = []
         for value in values:
             swept = dataclasses.replace(confounder, kind=kind, **{field: value})
-            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed, args.history)
+            result = evaluate(policy, args.env_id, swept, args.eval_episodes, args.seed, args.history,
+                              args.history_pad)
             out[key].append({f"confounder_{field}": value, "marginal_std": swept.marginal_std, **result})
     return out
 
@@ -379,7 +390,8 @@ LQ_STATE_GRID = np.linspace(-1.0, 1.0, 21, dtype=np.float32)  # states s at whic
 LQ_ACTION_GRID = 1201  # actions per state at which the critic's argmax is searched (a step of 0.005 in +-3)
 
 
-def lq_gains(policy: Policy, critic: Critic | None, envs, history: int = 0, seed: int = 0) -> dict:
+def lq_gains(policy: Policy, critic: Critic | None, envs, history: int = 0, seed: int = 0,
+             history_pad: str = "zero") -> dict:
     """The gains of a run on ConfoundedLQ-v0 (1-D): ``k_hat``, minus the slope of the deterministic action over the
     states ``LQ_STATE_GRID``; ``k_critic``, minus the slope of argmax_a Q(s, a) over the same states (the greedy
     policy of the critic, searched on ``LQ_ACTION_GRID`` actions of the box; None without a critic);
@@ -394,7 +406,7 @@ def lq_gains(policy: Policy, critic: Critic | None, envs, history: int = 0, seed
     actor that maximises it inherits it, whatever else it conditions on (method notes, section 8)."""
     lq = envs.envs[0].unwrapped
     if history:
-        k_hat, k_critic = lq_rollout_gains(policy, critic, history, seed)
+        k_hat, k_critic = lq_rollout_gains(policy, critic, history, seed, history_pad=history_pad)
     else:
         grid = LQ_STATE_GRID[:, None]
         k_hat = -float(np.polyfit(grid[:, 0], policy(grid)[:, 0], 1)[0])
@@ -421,7 +433,7 @@ LQ_CRITIC_STATES = 200  # of their observations, at most this many (evenly space
 
 
 def lq_rollout_gains(policy: Policy, critic: Critic | None, history: int = 0, seed: int = 0,
-                     episodes: int = LQ_ROLLOUT_EPISODES) -> tuple[float, float | None]:
+                     episodes: int = LQ_ROLLOUT_EPISODES, history_pad: str = "zero") -> tuple[float, float | None]:
     """(k_hat, k_critic) along clean rollouts of ConfoundedLQ-v0 (1-D): minus the least-squares slope of the
     deterministic action a_t on s_t over the visited observations (with their ``history``), and of the critic's
     greedy action at up to ``LQ_CRITIC_STATES`` of them (None without a critic). The episodes use the evaluation
@@ -432,7 +444,7 @@ def lq_rollout_gains(policy: Policy, critic: Critic | None, history: int = 0, se
         >>> round(k_hat, 6), k_critic
         (1.3, None)
     """
-    env = make(LQ_ID, Confounder("none"), history=history)
+    env = make(LQ_ID, Confounder("none"), history=history, history_pad=history_pad)
     low, high = env.action_space.low, env.action_space.high
     obs_rows, actions = [], []
     for i in range(episodes):
@@ -457,7 +469,7 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
     returns clean, at rho and at -rho next to their closed-form values for gain k_hat."""
     lq = envs.envs[0].unwrapped
     beta, sigma, rho = lq.beta, lq.sigma, lq.rho
-    out = lq_gains(policy, critic, envs, args.history, args.seed) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
+    out = lq_gains(policy, critic, envs, args.history, args.seed, args.history_pad) | {"beta": beta, "sigma": sigma, "rho": rho, "eval": {}}
     k_hat = out["k_hat"]
     cases = {"clean": (Confounder("none"), 0.0)}  # name: (confounder, its rho in the closed form)
     if rho == 1.0:  # the episodic bias: no -rho twin
@@ -467,7 +479,8 @@ def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:
         cases |= {"rho": (Confounder("ar1", std=sigma, rho=rho), rho),
                   "minus_rho": (Confounder("ar1", std=sigma, rho=-rho), -rho)}
     for name, (confounder, case_rho) in cases.items():
-        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history)
+        result = evaluate(policy, args.env_id, confounder, args.eval_episodes, args.seed, args.history,
+                          args.history_pad)
         try:
             closed = lq_return(k_hat, case_rho, beta, confounder.std if confounder.kind != "none" else 0.0,
                                lq.sigma_w)

@@ -88,13 +88,13 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     target alone hardly teaches (docs/confounders.md); 0: off, as in CleanRL's SAC"""
 
 
-def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0):
+def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0, history_pad="zero"):
     def thunk():
         if capture_video and idx == 0:
-            env = confounding.make(env_id, confounder, seed, history, render_mode="rgb_array")
+            env = confounding.make(env_id, confounder, seed, history, history_pad, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
-            env = confounding.make(env_id, confounder, seed, history)
+            env = confounding.make(env_id, confounder, seed, history, history_pad)
         env = gym.wrappers.RecordEpisodeStatistics(env)
         env.action_space.seed(seed)
         return env
@@ -322,7 +322,8 @@ if __name__ == "__main__":
     # env setup: SAME_STEP autoreset puts the true last observation of an ending step in infos["final_obs"]
     confounder = experiment.confounder_from_args(args)
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder, args.history)
+        [make_env(args.env_id, args.seed + i, i, args.capture_video, run_name, confounder, args.history,
+                  args.history_pad)
          for i in range(args.num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )

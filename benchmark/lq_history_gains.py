@@ -27,12 +27,12 @@ import sac_continuous_action as sac  # noqa: E402
 from confounding import LQ_ID, Confounder, make  # noqa: E402
 
 
-def split_gains(policy, history: int, episodes: int = 200, seed: int = 0) -> dict:
+def split_gains(policy, history: int, episodes: int = 200, seed: int = 0, history_pad: str = "zero") -> dict:
     """{"rollouts", "first_step", "full_history"}: minus the slope of ``policy``'s action on s_t over clean
     rollouts (the report's k_hat for a run of seed ``seed``: its evaluation seeds), over the first observations of
     ``episodes`` episodes (the same starts), and over observations reached after at least ``history`` clean steps
     of uniform random actions."""
-    env = make(LQ_ID, Confounder("none"), history=history)
+    env = make(LQ_ID, Confounder("none"), history=history, history_pad=history_pad)  # the first steps' padding
     rng = np.random.default_rng(seed)
     first, full = [], []
     for i in range(episodes):
@@ -48,7 +48,8 @@ def split_gains(policy, history: int, episodes: int = 200, seed: int = 0) -> dic
         rows = np.asarray(rows, dtype=np.float32)
         return -float(np.polyfit(rows[:, 0], np.asarray(policy(rows))[:, 0], 1)[0])
 
-    return {"rollouts": experiment.lq_rollout_gains(policy, None, history, seed)[0], "first_step": gain(first),
+    return {"rollouts": experiment.lq_rollout_gains(policy, None, history, seed, history_pad=history_pad)[0],
+            "first_step": gain(first),
             "full_history": gain(full)}
 
 
@@ -90,7 +91,8 @@ def main():
         except (OSError, ValueError, KeyError, RuntimeError) as e:
             sys.exit(f"lq_history_gains.py: {e}")
         lq, history = summary["lq"], summary["args"]["history"]
-        k = split_gains(policy, history, a.episodes, summary["args"]["seed"])
+        k = split_gains(policy, history, a.episodes, summary["args"]["seed"],
+                        summary["args"].get("history_pad", "zero"))  # runs from before --history-pad: zero
         lam = [(x - 1.0) / (lq["k_obs"] - 1.0) for x in (lq["k_hat"], k["first_step"], k["full_history"])]
         cells.setdefault(summary["args"]["exp_name"], []).append(lam)
         print(f"| {run.name} | {history} | {lq['k_obs']:.2f} | {lq['k_hat']:.3f} | {k['rollouts']:.3f} | "

@@ -63,6 +63,7 @@ def lq_cells():
         "sac_h1": ("sac", ["--history", "1"]),  # the agent's own last transition(s) observed, u hidden (issue 25)
         "sac_h4": ("sac", ["--history", "4"]),
         "sac_h1_model": ("sac", ["--history", "1", "--model-loss", "1"]),  # and a next-state head on the critics
+        "sac_h1_model_reset": ("sac", ["--history", "1", "--model-loss", "1", "--history-pad", "reset"]),  # still past
     }
     ar1 = ["--confounder", "ar1", "--confounder-rho"]
     settings = {  # label: (confounder flags, gamma, methods)
@@ -71,7 +72,8 @@ def lq_cells():
         "rho0.8_g0.9": ([*ar1, "0.8"], "0.9", ["sac", "dosac", "dosac_buffer_bdexec", "sac_qexec"]),
         "rho0.5_g0": ([*ar1, "0.5"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv"]),
         "episodic_g0": (["--confounder", "episodic"], "0", ["sac", "dosac", "sac_qexec", "sac_qiv", "dosac_qiv",
-                                                             "sac_h1", "sac_h4", "sac_h1_model"]),
+                                                             "sac_h1", "sac_h4", "sac_h1_model",
+                                                             "sac_h1_model_reset"]),
     }
     cells = {}
     for setting, (confounder, gamma, names) in settings.items():
@@ -120,6 +122,7 @@ def mujoco_map_cells():
                "sac_h1": ("sac", ["--history", "1"]), "sac_h4": ("sac", ["--history", "4"]),
                "sac_h16": ("sac", ["--history", "16"]), "sac_qiv": ("sac", ["--critic-action", "iv"]),
                "sac_h1_model": ("sac", ["--history", "1", "--model-loss", "1"]),  # untuned weight 1
+               "sac_h1_model_reset": ("sac", ["--history", "1", "--model-loss", "1", "--history-pad", "reset"]),
                "dosac": ("dosac", []),  # paper mode at SAC's width and learning rates (same)
                "dosac_own": ("dosac", ["--hidden-dim", "512", "--policy-lr", "1e-3", "--q-lr", "1e-3"])}
     return {f"{c}_{m}": (None, algo, [*same, *MAP_CONFOUNDERS[c], *flags])

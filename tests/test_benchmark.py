@@ -323,7 +323,7 @@ def test_confounded_lq_experiment_cells(tmp_path):
     proc = sweep("--experiment", "confounded-lq", "--seeds", "1", "2", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[0] == "confounded-lq: 66 runs, 0 already done, 66 to run"
+    assert lines[0] == "confounded-lq: 70 runs, 0 already done, 70 to run"
     qexec = [line for line in lines if "--exp-name rho0.8_g0_sac_qexec " in line]
     assert len(qexec) == 2 and "sac_continuous_action.py --env-id ConfoundedLQ-v0" in qexec[0]
     assert "--critic-action executed" in qexec[0] and "--confounder-rho 0.8 --gamma 0" in qexec[0]
@@ -332,6 +332,8 @@ def test_confounded_lq_experiment_cells(tmp_path):
     assert "--confounder episodic --gamma 0 --critic-action iv" in qiv and "--confounder-rho" not in qiv
     model = next(line for line in lines if "--exp-name rho0.8_g0_sac_h1_model " in line)
     assert "--confounder-rho 0.8 --gamma 0 --history 1 --model-loss 1" in model
+    still = next(line for line in lines if "--exp-name episodic_g0_sac_h1_model_reset " in line)
+    assert "--confounder episodic --gamma 0 --history 1 --model-loss 1 --history-pad reset" in still
     picked = sweep("--experiment", "confounded-lq", "--cells", "rho0_g0_sac", "--seeds", "1", "--dry-run", cwd=tmp_path)
     assert picked.stdout.splitlines()[0] == "confounded-lq: 1 runs, 0 already done, 1 to run"
     bad = sweep("--experiment", "confounded-lq", "--cells", "rho9_sac", "--dry-run", cwd=tmp_path)
@@ -482,7 +484,7 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
     (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert lines[0] == "mujoco-map: 27 runs, 0 already done, 27 to run"
+    assert lines[0] == "mujoco-map: 30 runs, 0 already done, 30 to run"
     assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line and "--confounder-std 0.5" in line
                for line in lines[1:])
     oracle = next(line for line in lines if "--exp-name episodic_oracle " in line)
@@ -490,6 +492,8 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in lines if "--exp-name ar1_sac " in line)
     assert "--history 16" in next(line for line in lines if "--exp-name iid_sac_h16 " in line)
     assert "--history 1 --model-loss 1" in next(line for line in lines if "--exp-name episodic_sac_h1_model " in line)
+    assert "--history 1 --model-loss 1 --history-pad reset" in next(
+        line for line in lines if "--exp-name episodic_sac_h1_model_reset " in line)
     two = sweep("--experiment", "mujoco-map", "--env-ids", "Reacher-v4", "HalfCheetah-v4", "--cells", "iid_sac",
                 "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert two[0] == "mujoco-map: 2 runs, 0 already done, 2 to run"

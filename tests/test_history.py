@@ -82,6 +82,42 @@ def test_cleared_at_episode_starts_under_same_step_autoreset():
     assert np.allclose(past[0][1], 0.7) and past[0][2] == 1 and past[1][2] == 0
 
 
+def test_reset_pad_fills_an_empty_past_with_the_first_observation_and_a_zero_action():
+    """Test that --history-pad reset fills each block of a past not yet lived with the episode's first observation,
+    a zero action and mask 0, at reset and at a SAME_STEP autoreset, and that real transitions push it out lag by
+    lag (mask 1); zero, the default, leaves zeros."""
+    envs = gym.vector.SyncVectorEnv([lambda: make("Pendulum-v1", Confounder("ar1", std=0.3, rho=0.9), seed=0,
+                                                  history=2, history_pad="reset", max_episode_steps=3)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+    def still(obs):
+        o, past = blocks(obs, 3, 1, 2)
+        return all(np.array_equal(p, o) and np.all(a == 0) and has == 0 for p, a, has in past)
+
+    obs, _ = envs.reset(seed=0)
+    first = obs[0, :3].copy()
+    assert still(obs[0]) and np.any(first != 0)
+    obs, *_ = envs.step(np.full((1, 1), 0.5, np.float32))
+    _, past = blocks(obs[0], 3, 1, 2)
+    assert np.array_equal(past[0][0], first) and np.allclose(past[0][1], 0.5) and past[0][2] == 1
+    assert np.array_equal(past[1][0], first) and np.all(past[1][1] == 0) and past[1][2] == 0
+    for _ in range(2):
+        obs, _, _, trunc, infos = envs.step(np.full((1, 1), 0.1, np.float32))
+    assert trunc[0] and still(obs[0]) and not np.array_equal(obs[0, :3], first)  # the next episode's own start
+    assert [has for *_, has in blocks(infos["final_obs"][0], 3, 1, 2)[1]] == [1, 1]
+    assert np.all(make("Pendulum-v1", Confounder("none"), seed=0, history=2).reset(seed=0)[0][3:] == 0)
+
+
+@pytest.mark.parametrize("script", TINY_FLAGS)
+def test_every_scripts_make_env_passes_the_history_pad_on(script):
+    """Test that each script's own make_env builds the history with the padding it is given."""
+    module = __import__(script[: -len(".py")])
+    env = module.make_env("Pendulum-v1", 0, 0, False, "x", Confounder("none"), 1, "reset")()
+    obs, _ = env.reset(seed=0)
+    assert np.array_equal(obs[3:6], obs[:3]) and np.all(obs[6:] == 0)
+    env.close()
+
+
 class Options(gym.Env):
     """Records the options of each reset; float32 observations."""
 
@@ -104,8 +140,9 @@ def test_history_defaults_spec_dtypes_and_reset_options():
     env = History(gym.make("Pendulum-v1"))
     assert env.length == 1 and env.observation_space.shape == (3 + 1 * (3 + 1 + 1),)
     env = History(gym.make("Pendulum-v1"), length=3)
-    assert env.spec.additional_wrappers[-1].kwargs == {"length": 3}
+    assert env.spec.additional_wrappers[-1].kwargs == {"length": 3, "pad": "zero"}
     assert gym.make(env.spec).observation_space.shape == env.observation_space.shape == (18,)
+    assert gym.make(History(gym.make("Pendulum-v1"), length=2, pad="reset").spec).pad == "reset"
     wrapped = History(Options())
     obs, _ = wrapped.reset(seed=0, options={"x": 1})
     assert wrapped.env.options == {"x": 1}
@@ -157,6 +194,7 @@ def test_every_script_trains_and_evaluates_with_history(script, tmp_path):
 
 @pytest.mark.parametrize("script, extra", [("sac_continuous_action.py", []),
                                            ("sac_continuous_action.py", ["--model-loss", "1"]),
+                                           ("sac_continuous_action.py", ["--model-loss", "1", "--history-pad", "reset"]),
                                            ("dosac_continuous_action.py", ["--model-loss", "1"])])
 def test_history_run_resumes_to_identical_numbers(script, extra, tmp_path):
     """Test that a --history run stopped by SIGTERM resumes to the numbers of an uninterrupted one: the wrapper's
@@ -165,6 +203,7 @@ def test_history_run_resumes_to_identical_numbers(script, extra, tmp_path):
     args = [*flags(script), "--history", "3", *extra]
     run_script(script, *args, "--run-name", "straight", cwd=tmp_path)
     assert ("losses/model_error" in scalar_tags(tmp_path, "straight")) == bool(extra)
+    assert read_summary(tmp_path, "straight")["args"]["history_pad"] == ("reset" if "reset" in extra else "zero")
     rc, err = interrupt(script, args, "run", tmp_path)
     assert rc == EXIT_INTERRUPTED, err
     proc = run_script(script, *args, "--run-name", "run", cwd=tmp_path)
@@ -339,8 +378,9 @@ def test_model_loss_makes_the_critic_features_infer_u_from_the_history():
 def test_lq_history_gains_split_the_first_step_from_a_full_history(tmp_path):
     """Test that benchmark/lq_history_gains.py reads the gain of a policy that infers u from its last transition
     where it is used: the optimal H = 1 policy under AR(1) rho 0.8, a = -(1 + rho) s_t + rho (s_{t-1} + a_{t-1}),
-    acts as a = -s_t given a clean past (gain 1) and as a = -1.8 s_t at an episode's first step (an empty past),
-    and a memoryless a = -1.3 s has gain 1.3 in both; a run folder without a saved model is one line."""
+    acts as a = -s_t given a clean past (gain 1) and as a = -1.8 s_t at an episode's first step (an empty past of
+    zeros; gain 1 there too, and over rollouts, where the empty past is a still one, --history-pad reset), and a
+    memoryless a = -1.3 s has gain 1.3 in both; a run folder without a saved model is one line."""
     sys.path.insert(0, str(ROOT / "benchmark"))
     import lq_history_gains
 
@@ -352,6 +392,9 @@ def test_lq_history_gains_split_the_first_step_from_a_full_history(tmp_path):
     assert 1.0 < k["rollouts"] < 1.8  # the report's k_hat mixes the two
     k = lq_history_gains.split_gains(lambda x: -1.3 * x[:, :1], history=2, episodes=50)
     assert all(v == pytest.approx(1.3, abs=1e-4) for v in k.values())
+    # a still past (--history-pad reset) implies u_{-1} = 0 here, so the same policy acts as gain 1 from the start
+    k = lq_history_gains.split_gains(optimal, history=1, episodes=50, history_pad="reset")
+    assert all(v == pytest.approx(1.0, abs=1e-4) for v in k.values())
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "summary.json").write_text('{"args": {"env_id": "ConfoundedLQ-v0", "history": 1}}')
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "lq_history_gains.py"), str(tmp_path / "run")],

@@ -140,6 +140,8 @@ PRECISION = ("sac_continuous_action.py", "dosac_continuous_action.py", "td3_cont
 CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16, auto") for script in PRECISION]
 CASES += [(script, ["--model-loss", "-1"], "--model-loss must be >= 0")
           for script in ("sac_continuous_action.py", "dosac_continuous_action.py")]
+CASES += [(script, ["--history", "1", "--history-pad", "mirror"], "--history-pad must be one of zero, reset")
+          for script in ("sac_continuous_action.py", "ppo_continuous_action.py")]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
