@@ -3,8 +3,9 @@ deterministic action on s_t over clean rollouts (``experiment.lq_rollout_gains``
 in one step, so that slope is set mostly by an episode's first steps, where the history is empty or partial. This
 splits it: the gain at the first step (no past: u_0 is independent of s_0, so k_do = 1 is right there too) and the
 gain with a full clean history (H steps of uniform random actions without noise, so the past reveals u = 0). Each
-with lambda = (k - 1) / (k_obs - 1), k_obs the run's own; then per cell (the runs' --exp-name) the IQM of each
-lambda over its seeds with a 95% bootstrap interval.
+with lambda = (k - 1) / (k_obs - 1), k_obs the run's own; and the clean return of the run's evaluation episodes,
+split into the first step's reward and the later steps'. Then per cell (the runs' --exp-name) the IQM of each
+lambda over its seeds with a 95% bootstrap interval, and the median of each part of the return.
 
     python sac_continuous_action.py --env-id ConfoundedLQ-v0 --history 1 ... --save-model
     python benchmark/lq_history_gains.py runs/RUN_NAME [runs/RUN_NAME ...]
@@ -53,6 +54,24 @@ def split_gains(policy, history: int, episodes: int = 200, seed: int = 0, histor
             "full_history": gain(full)}
 
 
+def return_split(policy, history: int, seed: int = 0, history_pad: str = "zero",
+                 episodes: int = experiment.LQ_ROLLOUT_EPISODES) -> tuple[float, float]:
+    """(first, later): the mean clean return over the evaluation episodes of a run of seed ``seed``, split into the
+    first step's reward (an empty past) and the sum of the others' (the steps a past steers)."""
+    env = make(LQ_ID, Confounder("none"), history=history, history_pad=history_pad)
+    first = later = 0.0
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + experiment.EVAL_SEED_OFFSET + i)
+        t, truncated = 0, False
+        while not truncated:
+            obs, reward, _, truncated, _ = env.step(np.clip(policy(obs[None])[0], env.action_space.low,
+                                                            env.action_space.high))
+            first, later = (first + reward, later) if t == 0 else (first, later + reward)
+            t += 1
+    env.close()
+    return first / episodes, later / episodes
+
+
 def load_policy(run: Path):
     """The deterministic policy tanh(mean) of a run's saved actor, and the run's summary."""
     summary = json.loads((run / "summary.json").read_text())
@@ -82,25 +101,31 @@ def main():
     a = p.parse_args()
     if a.episodes < 2:
         sys.exit("lq_history_gains.py: --episodes must be >= 2")
-    print("| run | H | k_obs | k_hat (report) | rollouts | first step | full clean history | lambda: report, first step, full |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| run | H | pad | k_obs | k_hat (report) | rollouts | first step | full clean history | "
+          "lambda: report, first step, full | clean return: first step, later |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     cells = {}
     for run in a.runs:
         try:
             policy, summary = load_policy(run)
         except (OSError, ValueError, KeyError, RuntimeError) as e:
             sys.exit(f"lq_history_gains.py: {e}")
-        lq, history = summary["lq"], summary["args"]["history"]
-        k = split_gains(policy, history, a.episodes, summary["args"]["seed"],
-                        summary["args"].get("history_pad", "zero"))  # runs from before --history-pad: zero
+        lq, history, seed = summary["lq"], summary["args"]["history"], summary["args"]["seed"]
+        pad = summary["args"].get("history_pad", "zero")  # runs from before --history-pad: zero
+        k = split_gains(policy, history, a.episodes, seed, pad)
         lam = [(x - 1.0) / (lq["k_obs"] - 1.0) for x in (lq["k_hat"], k["first_step"], k["full_history"])]
-        cells.setdefault(summary["args"]["exp_name"], []).append(lam)
-        print(f"| {run.name} | {history} | {lq['k_obs']:.2f} | {lq['k_hat']:.3f} | {k['rollouts']:.3f} | "
-              f"{k['first_step']:.3f} | {k['full_history']:.3f} | {lam[0]:.2f}, {lam[1]:.2f}, {lam[2]:.2f} |")
-    print("\n| cell | seeds | lambda IQM [95% CI]: report | first step | full clean history |\n|---|---|---|---|---|")
+        first, later = return_split(policy, history, seed, pad, summary["args"]["eval_episodes"])
+        cells.setdefault(summary["args"]["exp_name"], []).append([*lam, first, later])
+        print(f"| {run.name} | {history} | {pad} | {lq['k_obs']:.2f} | {lq['k_hat']:.3f} | {k['rollouts']:.3f} | "
+              f"{k['first_step']:.3f} | {k['full_history']:.3f} | {lam[0]:.2f}, {lam[1]:.2f}, {lam[2]:.2f} | "
+              f"{first:.2f}, {later:.2f} |")
+    print("\n| cell | seeds | lambda IQM [95% CI]: report | first step | full clean history | "
+          "clean return, median: first step | later |\n|---|---|---|---|---|---|---|")
     for name, rows in sorted(cells.items()):
-        parts = [report.iqm_ci(col) for col in np.asarray(rows).T]
-        print(f"| {name} | {len(rows)} | " + " | ".join(f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in parts) + " |")
+        rows = np.asarray(rows)
+        parts = [report.iqm_ci(col) for col in rows[:, :3].T]
+        print(f"| {name} | {len(rows)} | " + " | ".join(f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in parts)
+              + f" | {np.median(rows[:, 3]):.2f} | {np.median(rows[:, 4]):.2f} |")
 
 
 if __name__ == "__main__":

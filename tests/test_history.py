@@ -392,6 +392,9 @@ def test_lq_history_gains_split_the_first_step_from_a_full_history(tmp_path):
     assert 1.0 < k["rollouts"] < 1.8  # the report's k_hat mixes the two
     k = lq_history_gains.split_gains(lambda x: -1.3 * x[:, :1], history=2, episodes=50)
     assert all(v == pytest.approx(1.3, abs=1e-4) for v in k.values())
+    # gain 0.5: s_{t+1} = s_t / 2, so the first reward is -E[s_0^2] / 4 and the later ones sum to a third of it
+    first, later = lq_history_gains.return_split(lambda x: -0.5 * x[:, :1], history=1, episodes=400)
+    assert later / first == pytest.approx(1 / 3, abs=1e-6) and first == pytest.approx(-0.25, rel=0.15)
     # a still past (--history-pad reset) implies u_{-1} = 0 here, so the same policy acts as gain 1 from the start
     k = lq_history_gains.split_gains(optimal, history=1, episodes=50, history_pad="reset")
     assert all(v == pytest.approx(1.0, abs=1e-4) for v in k.values())
