@@ -539,11 +539,11 @@ METHOD_COLORS = {"sac": "#1f77b4", "oracle": "#2ca02c", "sac_qexec": "#2ca02c", 
                  "dosac": "#ff7f0e", "dosac_own": "#ffbb78", "dosac_shuffled": "#8c564b", "dosac_buffer": "#e377c2",
                  "dosac_buffer_k4": "#7f7f7f", "dosac_buffer_bdexec": "#bcbd22", "dosac_qexec": "#17becf",
                  "dosac_qiv": "#c49c94", "sac_h1": "#9467bd", "sac_h4": "#5b2c83", "sac_h16": "#c5b0d5",
-                 "sac_h1_model": "#e7298a",
+                 "sac_h1_model": "#e7298a", "sac_h1_model_reset": "#a6761d",
                  "sac_trained_clean": "#000000", "sac_paper_hp": "#aec7e8", "td3": "#98df8a", "ddpg": "#ff9896",
                  "ppo": "#dbdb8d", "rpo": "#9edae5", "ace": "#f7b6d2"}
 # the methods a panel of curves shows first (at most PANEL_METHODS; the report's tables have every one)
-PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h4", "sac_qiv", "dosac", "sac_h16",
+PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_model_reset", "sac_h4", "sac_qiv", "dosac", "sac_h16",
                "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
@@ -565,7 +565,8 @@ DISPLAY = {"sac": "SAC", "sac_qexec": "oracle (critic on a + u)", "oracle": "ora
            "dosac_qexec": "DoSAC, critic on a + u", "sac_qiv": "SAC, iv critic (u hidden)", "sac_h1": "SAC, history 1",
            "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)",
            "dosac_own": "DoSAC (its own width 512, lr 1e-3)",
-           "sac_h1_model": "SAC, history 1, next-state loss"}
+           "sac_h1_model": "SAC, history 1, next-state loss",
+           "sac_h1_model_reset": "SAC, history 1, next-state loss, still past"}
 
 
 def display(label):
@@ -613,7 +614,8 @@ def cell_plots(table_cells, out):
     colors = palette(list(lq))
     by_setting = {st: [m for m in lq if split_label(m)[0] == st] for st in settings}
     defined = [st for st in settings if any(abs(lq[m]["lq"]["k_obs"].get("mean", 1.0) - 1.0) >= 0.1 for m in by_setting[st])]
-    width = max(3.2 * len(defined), 5.5)  # one panel still has room for the title
+    longest = max((len(display(m)) for st in defined for m in by_setting[st]), default=0)
+    width = max(max(3.2, 1.6 + 0.07 * longest) * len(defined), 5.5)  # room for the labels; one panel, the title
     fig, axes = plt.subplots(1, len(defined), figsize=(width, 4.2), squeeze=False, sharex=True)
     for ax, st in zip(axes[0], defined):  # lambda is undefined where nothing is confounded (k_obs = k_do)
         names = in_panel_order(by_setting[st])
