@@ -42,6 +42,7 @@ __all__ = [
     "periodic_evaluation",
     "final_evaluation",
     "lq_gains",
+    "lq_clean_rollouts",
     "lq_rollout_gains",
     "lq_report",
     "write_summary",
@@ -432,36 +433,50 @@ LQ_ROLLOUT_EPISODES = 10  # clean episodes whose states give an agent with histo
 LQ_CRITIC_STATES = 200  # of their observations, at most this many (evenly spaced) for the critic's argmax
 
 
+def lq_clean_rollouts(policy: Policy, history: int = 0, seed: int = 0, episodes: int = LQ_ROLLOUT_EPISODES,
+                      history_pad: str = "zero") -> dict:
+    """``episodes`` clean episodes of ConfoundedLQ-v0 under the deterministic ``policy``, on the evaluation seeds of
+    a run of seed ``seed``, with its ``history``: per step the observation (``obs``), the unclipped action
+    (``actions``), the reward (``rewards``) and the step's index within its episode (``t``); and the env's
+    ``action_space``."""
+    env = make(LQ_ID, Confounder("none"), history=history, history_pad=history_pad)
+    low, high = env.action_space.low, env.action_space.high
+    rows = {"obs": [], "actions": [], "rewards": [], "t": []}
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        t, truncated = 0, False
+        while not truncated:
+            action = policy(obs[None])[0]
+            rows["obs"].append(obs)
+            rows["actions"].append(action[0])
+            obs, reward, _, truncated, _ = env.step(np.clip(action, low, high))
+            rows["rewards"].append(reward)
+            rows["t"].append(t)
+            t += 1
+    env.close()
+    out = {k: np.asarray(v, dtype=np.float32 if k == "obs" else None) for k, v in rows.items()}
+    return out | {"action_space": env.action_space}
+
+
 def lq_rollout_gains(policy: Policy, critic: Critic | None, history: int = 0, seed: int = 0,
                      episodes: int = LQ_ROLLOUT_EPISODES, history_pad: str = "zero") -> tuple[float, float | None]:
-    """(k_hat, k_critic) along clean rollouts of ConfoundedLQ-v0 (1-D): minus the least-squares slope of the
-    deterministic action a_t on s_t over the visited observations (with their ``history``), and of the critic's
-    greedy action at up to ``LQ_CRITIC_STATES`` of them (None without a critic). The episodes use the evaluation
-    seeds. For a memoryless linear policy a = -k s both equal the grid gains of ``lq_gains``.
+    """(k_hat, k_critic) along clean rollouts of ConfoundedLQ-v0 (1-D, ``lq_clean_rollouts``): minus the
+    least-squares slope of the deterministic action a_t on s_t over the visited observations (with their
+    ``history``), and of the critic's greedy action at up to ``LQ_CRITIC_STATES`` of them (None without a critic).
+    For a memoryless linear policy a = -k s both equal the grid gains of ``lq_gains``.
 
     Example:
         >>> k_hat, k_critic = lq_rollout_gains(lambda x: -1.3 * x[:, :1], None, history=2)
         >>> round(k_hat, 6), k_critic
         (1.3, None)
     """
-    env = make(LQ_ID, Confounder("none"), history=history, history_pad=history_pad)
-    low, high = env.action_space.low, env.action_space.high
-    obs_rows, actions = [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + EVAL_SEED_OFFSET + i)
-        truncated = False
-        while not truncated:
-            action = policy(obs[None])[0]
-            obs_rows.append(obs)
-            actions.append(action[0])
-            obs, _, _, truncated, _ = env.step(np.clip(action, low, high))
-    env.close()
-    obs_rows = np.asarray(obs_rows, dtype=np.float32)
-    k_hat = -float(np.polyfit(obs_rows[:, 0], np.asarray(actions), 1)[0])
+    rollouts = lq_clean_rollouts(policy, history, seed, episodes, history_pad)
+    obs_rows = rollouts["obs"]
+    k_hat = -float(np.polyfit(obs_rows[:, 0], rollouts["actions"], 1)[0])
     if critic is None:
         return k_hat, None
     pick = obs_rows[np.linspace(0, len(obs_rows) - 1, min(LQ_CRITIC_STATES, len(obs_rows))).astype(int)]
-    return k_hat, _critic_gain(critic, pick, pick[:, 0], env.action_space)
+    return k_hat, _critic_gain(critic, pick, pick[:, 0], rollouts["action_space"])
 
 
 def lq_report(policy: Policy, args, envs, critic: Critic | None = None) -> dict:

@@ -58,18 +58,9 @@ def return_split(policy, history: int, seed: int = 0, history_pad: str = "zero",
                  episodes: int = experiment.LQ_ROLLOUT_EPISODES) -> tuple[float, float]:
     """(first, later): the mean clean return over the evaluation episodes of a run of seed ``seed``, split into the
     first step's reward (an empty past) and the sum of the others' (the steps a past steers)."""
-    env = make(LQ_ID, Confounder("none"), history=history, history_pad=history_pad)
-    first = later = 0.0
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + experiment.EVAL_SEED_OFFSET + i)
-        t, truncated = 0, False
-        while not truncated:
-            obs, reward, _, truncated, _ = env.step(np.clip(policy(obs[None])[0], env.action_space.low,
-                                                            env.action_space.high))
-            first, later = (first + reward, later) if t == 0 else (first, later + reward)
-            t += 1
-    env.close()
-    return first / episodes, later / episodes
+    rollouts = experiment.lq_clean_rollouts(policy, history, seed, episodes, history_pad)
+    first = rollouts["t"] == 0
+    return float(rollouts["rewards"][first].sum()) / episodes, float(rollouts["rewards"][~first].sum()) / episodes
 
 
 def load_policy(run: Path):

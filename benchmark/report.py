@@ -543,8 +543,8 @@ METHOD_COLORS = {"sac": "#1f77b4", "oracle": "#2ca02c", "sac_qexec": "#2ca02c", 
                  "sac_trained_clean": "#000000", "sac_paper_hp": "#aec7e8", "td3": "#98df8a", "ddpg": "#ff9896",
                  "ppo": "#dbdb8d", "rpo": "#9edae5", "ace": "#f7b6d2"}
 # the methods a panel of curves shows first (at most PANEL_METHODS; the report's tables have every one)
-PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_model_reset", "sac_h4", "sac_qiv", "dosac", "sac_h16",
-               "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
+PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_model_reset", "sac_h4", "sac_qiv",
+               "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
 SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iid|ar1|episodic|none)_(.+)$")

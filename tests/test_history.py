@@ -194,7 +194,8 @@ def test_every_script_trains_and_evaluates_with_history(script, tmp_path):
 
 @pytest.mark.parametrize("script, extra", [("sac_continuous_action.py", []),
                                            ("sac_continuous_action.py", ["--model-loss", "1"]),
-                                           ("sac_continuous_action.py", ["--model-loss", "1", "--history-pad", "reset"]),
+                                           ("sac_continuous_action.py",
+                                            ["--model-loss", "1", "--history-pad", "reset"]),
                                            ("dosac_continuous_action.py", ["--model-loss", "1"])])
 def test_history_run_resumes_to_identical_numbers(script, extra, tmp_path):
     """Test that a --history run stopped by SIGTERM resumes to the numbers of an uninterrupted one: the wrapper's
