@@ -5,7 +5,9 @@ splits it: the gain at the first step (no past: u_0 is independent of s_0, so k_
 gain with a full clean history (H steps of uniform random actions without noise, so the past reveals u = 0). Each
 with lambda = (k - 1) / (k_obs - 1), k_obs the run's own; and the clean return of the run's evaluation episodes,
 split into the first step's reward and the later steps'. Then per cell (the runs' --exp-name) the IQM of each
-lambda over its seeds with a 95% bootstrap interval, and the median of each part of the return.
+lambda over its seeds with a 95% bootstrap interval, and the median of each part of the return. Where a clean
+episode comes to rest: the mean |s| of its last 10 steps, and the policy's action and gain on the still-past line
+(``still_line``), whose zero is where the clean loop settles.
 
     python sac_continuous_action.py --env-id ConfoundedLQ-v0 --history 1 ... --save-model
     python benchmark/lq_history_gains.py runs/RUN_NAME [runs/RUN_NAME ...]
@@ -55,12 +57,27 @@ def split_gains(policy, history: int, episodes: int = 200, seed: int = 0, histor
 
 
 def return_split(policy, history: int, seed: int = 0, history_pad: str = "zero",
-                 episodes: int = experiment.LQ_ROLLOUT_EPISODES) -> tuple[float, float]:
-    """(first, later): the mean clean return over the evaluation episodes of a run of seed ``seed``, split into the
-    first step's reward (an empty past) and the sum of the others' (the steps a past steers)."""
+                 episodes: int = experiment.LQ_ROLLOUT_EPISODES, settle: int = 10) -> tuple[float, float, float]:
+    """(first, later, settled): the mean clean return over the evaluation episodes of a run of seed ``seed``, split
+    into the first step's reward (an empty past) and the sum of the others' (the steps a past steers); and the mean
+    |s_t| over each episode's last ``settle`` observations, where a clean episode has settled (0 for a loop that
+    drives s to 0)."""
     rollouts = experiment.lq_clean_rollouts(policy, history, seed, episodes, history_pad)
     first = rollouts["t"] == 0
-    return float(rollouts["rewards"][first].sum()) / episodes, float(rollouts["rewards"][~first].sum()) / episodes
+    last = rollouts["t"] >= rollouts["t"].max() + 1 - settle
+    return (float(rollouts["rewards"][first].sum()) / episodes, float(rollouts["rewards"][~first].sum()) / episodes,
+            float(np.abs(rollouts["obs"][last, 0]).mean()))
+
+
+def still_line(policy, history: int) -> tuple[float, float]:
+    """(rest action, gain) of ``policy`` on the still-past line: observations o_t = s with every lag block (s, 0, 1),
+    a full past in which the agent stood at s with zero actions, the inputs of a clean episode that has come to
+    rest. Its past reveals u = 0 there, so the right action is -s (gain 1, rest action 0 at s = 0); a rest action d
+    with gain k settles the clean loop at s = d / k, not at 0."""
+    s = np.linspace(-1.0, 1.0, 41, dtype=np.float32)[:, None]
+    obs = np.hstack([s, *[np.hstack([s, np.zeros_like(s), np.ones_like(s)])] * history])
+    actions = np.asarray(policy(obs))[:, 0]
+    return float(actions[len(s) // 2]), -float(np.polyfit(s[:, 0], actions, 1)[0])
 
 
 def load_policy(run: Path):
@@ -93,8 +110,9 @@ def main():
     if a.episodes < 2:
         sys.exit("lq_history_gains.py: --episodes must be >= 2")
     print("| run | H | pad | k_obs | k_hat (report) | rollouts | first step | full clean history | "
-          "lambda: report, first step, full | clean return: first step, later |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "lambda: report, first step, full | clean return: first step, later | settled abs(s) | "
+          "still past: rest action, gain |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     cells = {}
     for run in a.runs:
         try:
@@ -105,18 +123,21 @@ def main():
         pad = summary["args"].get("history_pad", "zero")  # runs from before --history-pad: zero
         k = split_gains(policy, history, a.episodes, seed, pad)
         lam = [(x - 1.0) / (lq["k_obs"] - 1.0) for x in (lq["k_hat"], k["first_step"], k["full_history"])]
-        first, later = return_split(policy, history, seed, pad, summary["args"]["eval_episodes"])
-        cells.setdefault(summary["args"]["exp_name"], []).append([*lam, first, later])
+        first, later, settled = return_split(policy, history, seed, pad, summary["args"]["eval_episodes"])
+        rest, still_gain = still_line(policy, history)
+        cells.setdefault(summary["args"]["exp_name"], []).append([*lam, first, later, settled, abs(rest)])
         print(f"| {run.name} | {history} | {pad} | {lq['k_obs']:.2f} | {lq['k_hat']:.3f} | {k['rollouts']:.3f} | "
               f"{k['first_step']:.3f} | {k['full_history']:.3f} | {lam[0]:.2f}, {lam[1]:.2f}, {lam[2]:.2f} | "
-              f"{first:.2f}, {later:.2f} |")
+              f"{first:.2f}, {later:.2f} | {settled:.3f} | {rest:+.2f}, {still_gain:.2f} |")
     print("\n| cell | seeds | lambda IQM [95% CI]: report | first step | full clean history | "
-          "clean return, median: first step | later |\n|---|---|---|---|---|---|---|")
+          "clean return, median: first step | later | median: settled abs(s) | abs(rest action) |\n"
+          "|---|---|---|---|---|---|---|---|---|")
     for name, rows in sorted(cells.items()):
         rows = np.asarray(rows)
         parts = [report.iqm_ci(col) for col in rows[:, :3].T]
+        medians = np.median(rows[:, 3:], axis=0)
         print(f"| {name} | {len(rows)} | " + " | ".join(f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in parts)
-              + f" | {np.median(rows[:, 3]):.2f} | {np.median(rows[:, 4]):.2f} |")
+              + " | " + " | ".join(f"{m:.{2 if i < 2 else 3}f}" for i, m in enumerate(medians)) + " |")
 
 
 if __name__ == "__main__":

@@ -381,7 +381,8 @@ def test_lq_history_gains_split_the_first_step_from_a_full_history(tmp_path):
     where it is used: the optimal H = 1 policy under AR(1) rho 0.8, a = -(1 + rho) s_t + rho (s_{t-1} + a_{t-1}),
     acts as a = -s_t given a clean past (gain 1) and as a = -1.8 s_t at an episode's first step (an empty past of
     zeros; gain 1 there too, and over rollouts, where the empty past is a still one, --history-pad reset), and a
-    memoryless a = -1.3 s has gain 1.3 in both; a run folder without a saved model is one line."""
+    memoryless a = -1.3 s has gain 1.3 in both; where a clean episode settles, and the policy on the still-past line
+    that sets it; a run folder without a saved model is one line."""
     sys.path.insert(0, str(ROOT / "benchmark"))
     import lq_history_gains
 
@@ -394,8 +395,15 @@ def test_lq_history_gains_split_the_first_step_from_a_full_history(tmp_path):
     k = lq_history_gains.split_gains(lambda x: -1.3 * x[:, :1], history=2, episodes=50)
     assert all(v == pytest.approx(1.3, abs=1e-4) for v in k.values())
     # gain 0.5: s_{t+1} = s_t / 2, so the first reward is -E[s_0^2] / 4 and the later ones sum to a third of it
-    first, later = lq_history_gains.return_split(lambda x: -0.5 * x[:, :1], history=1, episodes=400)
+    first, later, settled = lq_history_gains.return_split(lambda x: -0.5 * x[:, :1], history=1, episodes=400)
     assert later / first == pytest.approx(1 / 3, abs=1e-6) and first == pytest.approx(-0.25, rel=0.15)
+    assert settled < 1e-9  # |s_40| = |s_0| / 2^40
+    # on the still-past line the optimal policy acts -s (rest action 0, gain 1); a rest action of 0.2 with gain 1,
+    # once the oldest lag's mask is 1, holds every clean episode at s = 0.2 from its third step
+    assert lq_history_gains.still_line(optimal, history=1) == pytest.approx((0.0, 1.0), abs=1e-6)
+    offset = lambda x: 0.2 * x[:, -1:] - x[:, :1]  # noqa: E731
+    assert lq_history_gains.still_line(offset, history=2) == pytest.approx((0.2, 1.0), abs=1e-6)
+    assert lq_history_gains.return_split(offset, history=2, episodes=20)[2] == pytest.approx(0.2, abs=1e-6)
     # a still past (--history-pad reset) implies u_{-1} = 0 here, so the same policy acts as gain 1 from the start
     k = lq_history_gains.split_gains(optimal, history=1, episodes=50, history_pad="reset")
     assert all(v == pytest.approx(1.0, abs=1e-4) for v in k.values())
