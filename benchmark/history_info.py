@@ -5,8 +5,12 @@ recurrent encoder adds no information, only an easier or a harder function to le
 
     python benchmark/history_info.py --env-id Reacher-v4 --confounder episodic --histories 0 1 4
     python benchmark/history_info.py --env-id ConfoundedLQ-v0 --confounder ar1 --rho 0.95
+    python benchmark/history_info.py --policy runs/RUN_NAME --histories 0 1   # along a trained agent's own data
 
-Actions are uniform in the action box (the scripts' warm-up); the noise has std 0.5, u_t is ``info["u"]`` of the
+Actions are uniform in the action box (the scripts' warm-up), or with ``--policy`` drawn as in training from a
+run's saved sac_continuous_action.py actor (``--save-model``), whose env id, confounder, noise std and rho, history
+and history padding the rollout then takes from the run (the agent's own data, as its replay buffer holds it); the
+noise has std 0.5 otherwise, u_t is ``info["u"]`` of the
 step a_t is sent to. The first 80% of the steps fit, the last 20% test (whole episodes on either side but one);
 R^2 is averaged over the action dims. Episodes are cut at ``--max-episode-steps`` (100): an episodic bias takes
 one value per episode, and 30 episodes of HalfCheetah's 1000 steps give an MLP too few to learn from (it memorises
@@ -22,20 +26,31 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import confounding  # noqa: E402
+import lq_history_gains  # noqa: E402  (benchmark/lq_history_gains.py: a run's saved actor as a policy)
 
 
 def rollout(env_id: str, confounder: confounding.Confounder, steps: int, history: int, seed: int = 0,
-            max_episode_steps: int | None = None):
-    """(observations, u): what a ``--history history`` agent saw before each of ``steps`` uniform random actions,
-    and the noise that action got, episodes cut at ``max_episode_steps`` (None: the env's own limit). A shorter
-    history's view is the first columns (``view``)."""
-    env = confounding.make(env_id, confounder, seed=seed, history=history, max_episode_steps=max_episode_steps)
+            max_episode_steps: int | None = None, policy=None, policy_history: int = 0, history_pad: str = "zero"):
+    """(observations, u): what a ``--history history`` agent saw before each of ``steps`` actions, and the noise
+    that action got, episodes cut at ``max_episode_steps`` (None: the env's own limit). The actions are uniform
+    random, or ``policy``'s (a batch of observations to actions) given the first ``policy_history`` lags of the
+    observation, clipped to the action box. A shorter history's view is the first columns (``view``)."""
+    history = max(history, policy_history)
+    env = confounding.make(env_id, confounder, seed=seed, history=history, max_episode_steps=max_episode_steps,
+                           history_pad=history_pad)
     env.action_space.seed(seed)
+    act_dim = env.action_space.shape[0]
+    obs_dim = confounding.state_dim(env.observation_space.shape[0], act_dim, history)
     obs, _ = env.reset(seed=seed)
     xs, us = [], []
     for _ in range(steps):
-        action = env.action_space.sample()
+        if policy is None:
+            action = env.action_space.sample()
+        else:
+            seen = view(obs[None], obs_dim, act_dim, policy_history).astype(np.float32)
+            action = np.clip(policy(seen)[0], env.action_space.low, env.action_space.high)
         next_obs, _, terminated, truncated, info = env.step(action)
         xs.append(obs)
         us.append(np.asarray(info["u"], dtype=np.float64).ravel())
@@ -89,10 +104,12 @@ def mlp_r2(x_fit, u_fit, x_test, u_test, updates: int = 3000, seed: int = 0) -> 
 
 
 def measure(env_id: str, confounder: confounding.Confounder, steps: int, histories, seed: int = 0,
-            updates: int = 3000, max_episode_steps: int | None = None) -> list[dict]:
-    """One row per history length: its observation size and the held-out linear and MLP R^2 of u_t on it."""
-    longest = max(histories)
-    x, u = rollout(env_id, confounder, steps, longest, seed, max_episode_steps)
+            updates: int = 3000, max_episode_steps: int | None = None, policy=None, policy_history: int = 0,
+            history_pad: str = "zero") -> list[dict]:
+    """One row per history length: its observation size and the held-out linear and MLP R^2 of u_t on it, over
+    ``rollout``'s steps (uniform random actions, or ``policy``'s)."""
+    longest = max(*histories, policy_history)
+    x, u = rollout(env_id, confounder, steps, longest, seed, max_episode_steps, policy, policy_history, history_pad)
     act_dim = u.shape[1]  # x has n + longest (n + m + 1) columns, u has m
     obs_dim = confounding.state_dim(x.shape[1], act_dim, longest)
     cut = int(0.8 * len(x))
@@ -114,18 +131,30 @@ def main():
     p.add_argument("--updates", type=int, default=3000, help="the MLP's Adam updates")
     p.add_argument("--max-episode-steps", type=int, default=100, help="episodes cut here (0: the env's own limit)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--policy", type=Path, help="a run folder: actions from its saved actor, the env and noise its own")
     args = p.parse_args()
     if args.steps < 100 or min(args.histories) < 0 or args.max_episode_steps < 0:
         sys.exit("history_info.py: --steps must be >= 100, every --histories value and --max-episode-steps >= 0")
     torch.set_num_threads(1)
-    confounder = confounding.Confounder(args.confounder, std=0.5, rho=args.rho if args.confounder == "ar1" else 0.0)
-    name = f"{args.confounder}" + (f" rho {args.rho}" if args.confounder == "ar1" else "")
-    cut = args.max_episode_steps or None
+    torch.manual_seed(args.seed)  # the --policy actor's draws
+    policy, run_history, pad, std, actions = None, 0, "zero", 0.5, "uniform random"
     try:
-        rows = measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates, cut)
-    except (gym.error.Error, ValueError) as e:  # an unknown env id, a non-Box space: one line, no traceback
+        if args.policy is not None:
+            policy, summary = lq_history_gains.load_policy(args.policy, sample=True)
+            run = summary["args"]
+            args.env_id, args.confounder, args.rho = run["env_id"], run["confounder"], run.get("confounder_rho", 0.0)
+            run_history, pad, std = run.get("history", 0), run.get("history_pad", "zero"), run["confounder_std"]
+            actions = f"{args.policy.name}'s sampled"
+        if args.confounder not in ("iid", "ar1", "episodic"):
+            raise ValueError(f"the run's confounder is {args.confounder}: no hidden noise to measure")
+        confounder = confounding.Confounder(args.confounder, std=std, rho=args.rho if args.confounder == "ar1" else 0.0)
+        cut = args.max_episode_steps or None
+        rows = measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates, cut, policy,
+                       run_history, pad)
+    except (gym.error.Error, OSError, KeyError, ValueError) as e:  # an unknown env id, a non-Box space, a bad run
         sys.exit(f"history_info.py: {e}")
-    print(f"{args.env_id}, {name} std 0.5, {args.steps} uniform random steps (80% fit, 20% test), episodes cut at "
+    name = f"{args.confounder}" + (f" rho {args.rho}" if args.confounder == "ar1" else "")
+    print(f"{args.env_id}, {name} std {std}, {args.steps} {actions} steps (80% fit, 20% test), episodes cut at "
           f"{cut or 'the env limit'}:")
     print("| history | obs dim | linear R^2 | MLP R^2 |\n|---|---|---|---|")
     for row in rows:

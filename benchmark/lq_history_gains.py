@@ -80,23 +80,26 @@ def still_line(policy, history: int) -> tuple[float, float]:
     return float(actions[len(s) // 2]), -float(np.polyfit(s[:, 0], actions, 1)[0])
 
 
-def load_policy(run: Path):
-    """The deterministic policy tanh(mean) of a run's saved actor, and the run's summary."""
+def load_policy(run: Path, sample: bool = False):
+    """The policy of a run's saved sac_continuous_action.py actor, on any env: the deterministic tanh(mean), or
+    with ``sample`` an action drawn as in training (from the global torch RNG); and the run's summary."""
     summary = json.loads((run / "summary.json").read_text())
     args = summary["args"]
-    if args.get("env_id") != LQ_ID:
-        raise ValueError(f"{run} is not a {LQ_ID} run (env id {args.get('env_id')})")
     models = sorted(run.glob("*.cleanrl_model"))
     if not models:
         raise ValueError(f"{run} has no .cleanrl_model: run it with --save-model")
-    env = make(LQ_ID, Confounder("none"), history=args["history"])
+    env = make(args["env_id"], Confounder("none"), history=args.get("history", 0))
     space = types.SimpleNamespace(single_observation_space=env.observation_space, single_action_space=env.action_space)
+    env.close()
     actor = sac.Actor(space, args["hidden_dim"])
     actor.load_state_dict(torch.load(models[0], weights_only=True)[0])
 
     @torch.no_grad()
     def policy(x):
-        mean, _ = actor(torch.as_tensor(x, dtype=torch.float32))
+        x = torch.as_tensor(x, dtype=torch.float32)
+        if sample:
+            return actor.get_action(x)[0].numpy()
+        mean, _ = actor(x)
         return (torch.tanh(mean) * actor.action_scale + actor.action_bias).numpy()
 
     return policy, summary
@@ -117,6 +120,8 @@ def main():
     for run in a.runs:
         try:
             policy, summary = load_policy(run)
+            if summary["args"].get("env_id") != LQ_ID:
+                raise ValueError(f"{run} is not a {LQ_ID} run (env id {summary['args'].get('env_id')})")
         except (OSError, ValueError, KeyError, RuntimeError) as e:
             sys.exit(f"lq_history_gains.py: {e}")
         lq, history, seed = summary["lq"], summary["args"]["history"], summary["args"]["seed"]

@@ -304,6 +304,54 @@ def test_history_info_measures_what_the_history_reveals_of_u():
     assert 0.1 < episodic[0]["mlp_r2"] < 0.7 and episodic[1]["mlp_r2"] > 0.9
     iid = history_info.measure(LQ_ID, Confounder("iid", std=0.5), 4000, [1], updates=500)
     assert abs(iid[0]["linear_r2"]) < 0.05 and iid[0]["mlp_r2"] < 0.05
+    # along a policy's own data: a = -s_t under the episodic bias gives s_{t+1} = u, so from an episode's second
+    # step the state alone reveals u (R^2 about 0.9: the first steps, 1 in 50, reveal none; under random actions
+    # at most 0.7); the policy sees the first policy_history lags of the observation
+    seen = []
+
+    def cancel(x):
+        seen.append(x.shape[1])
+        return -x[:, :1]
+
+    own = history_info.measure(LQ_ID, Confounder("episodic", std=0.5), 4000, [0], updates=1000, policy=cancel)
+    assert own[0]["linear_r2"] > 0.8 and own[0]["mlp_r2"] > 0.8 and set(seen) == {1}
+    seen.clear()
+    own = history_info.measure(LQ_ID, Confounder("episodic", std=0.5), 300, [0], updates=250, policy=cancel,
+                               policy_history=2)
+    assert set(seen) == {1 + 2 * 3}
+
+
+def test_history_info_reads_a_saved_agent(tmp_path):
+    """Test ``history_info.py --policy RUN`` end to end on a tiny saved ``--history 1`` ConfoundedLQ-v0 agent: the
+    env, the noise and the history are the run's (its table has the run's H = 1 view and its std), the actor is the
+    run's (``load_policy`` gives the saved actor's deterministic action, and a sampled one that differs); a run
+    folder without a saved model is one line."""
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", LQ_ID, "--history",
+               "1", "--confounder", "episodic", "--confounder-std", "0.3", "--save-model", "--run-name", "agent",
+               cwd=tmp_path)
+    run = tmp_path / "runs" / "agent"
+    sys.path.insert(0, str(ROOT / "benchmark"))
+    import lq_history_gains
+    policy, summary = lq_history_gains.load_policy(run)
+    actor = sac.Actor(types.SimpleNamespace(single_observation_space=gym.spaces.Box(-np.inf, np.inf, (4,)),
+                                            single_action_space=make(LQ_ID, Confounder("none")).action_space),
+                      summary["args"]["hidden_dim"])
+    actor.load_state_dict(torch.load(next(run.glob("*.cleanrl_model")), weights_only=True)[0])
+    x = np.array([[0.5, 0.2, -0.1, 1.0]], dtype=np.float32)
+    assert policy(x) == pytest.approx(actor.get_action(torch.as_tensor(x))[2].detach().numpy(), abs=1e-6)
+    sampled, _ = lq_history_gains.load_policy(run, sample=True)
+    assert not np.allclose(sampled(x), policy(x))
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "history_info.py"), "--policy", str(run),
+                          "--steps", "400", "--updates", "250", "--histories", "0", "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert f"{LQ_ID}, episodic std 0.3, 400 agent's sampled steps" in out.stdout
+    assert "| 0 | 1 |" in out.stdout and "| 1 | 4 |" in out.stdout
+    (run / summary["model_path"].split("/")[-1]).unlink()
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "history_info.py"), "--policy", str(run)],
+                         capture_output=True, text=True, timeout=120)
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode != 0 and len(lines) == 1 and "--save-model" in lines[0], out.stderr
 
 
 @pytest.mark.parametrize("env_id", ["Foo-v0", "CartPole-v1"], ids=["unknown", "discrete"])
