@@ -1,24 +1,25 @@
-"""How much of the hidden noise u_t an agent's observation reveals, before any training: the held-out R^2 of u_t
-fitted on what a ``--history H`` agent observes when it chooses a_t (H = 0: the state alone), by least squares and
-by a small MLP. It bounds what memory can give: where H = 1 already reveals nearly all of u, a longer history or a
-recurrent encoder adds no information, only an easier or a harder function to learn.
+"""How much of the hidden noise u_t an agent's observation reveals, before any training or along a trained agent's
+own data: the held-out R^2 of u_t fitted on what a ``--history H`` agent observes when it chooses a_t (H = 0: the
+state alone), by least squares and by a small MLP. It bounds what memory can give: where H = 1 already reveals
+nearly all of u, a longer history or a recurrent encoder adds no information, only an easier or a harder function
+to learn.
 
     python benchmark/history_info.py --env-id Reacher-v4 --confounder episodic --histories 0 1 4
     python benchmark/history_info.py --env-id ConfoundedLQ-v0 --confounder ar1 --rho 0.95
     python benchmark/history_info.py --policy runs/RUN_NAME --histories 0 1   # along a trained agent's own data
 
-Actions are uniform in the action box (the scripts' warm-up), or with ``--policy`` drawn as in training from a
-run's saved sac_continuous_action.py actor (``--save-model``), whose env id, confounder, noise std and rho, history
-and history padding the rollout then takes from the run (the agent's own data, as its replay buffer holds it); the
-noise has std 0.5 otherwise, u_t is ``info["u"]`` of the
-step a_t is sent to. The first 80% of the steps fit, the last 20% test (whole episodes on either side but one);
-R^2 is averaged over the action dims. Episodes are cut at ``--max-episode-steps`` (100): an episodic bias takes
-one value per episode, and 30 episodes of HalfCheetah's 1000 steps give an MLP too few to learn from (it memorises
-them: a negative held-out R^2).
+Actions are uniform in the action box (the scripts' warm-up), the noise of std 0.5; or with ``--policy`` drawn as in
+training from a run's saved sac_continuous_action.py actor (``--save-model``), the env id, training confounder,
+history and history padding the run's (the agent's own data, as its replay buffer holds it). u_t is ``info["u"]``
+of the step a_t is sent to. The first 80% of the steps fit, the last 20% test (whole episodes on either side but
+one); R^2 is averaged over the action dims. Episodes are cut at ``--max-episode-steps`` (100; with ``--policy`` the
+env's own limit, as the agent trained): an episodic bias takes one value per episode, and 30 episodes of
+HalfCheetah's 1000 steps give an MLP too few to learn from (it memorises them: a negative held-out R^2).
 """
 import argparse
 import math
 import sys
+import types
 from pathlib import Path
 
 import gymnasium as gym
@@ -28,6 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import confounding  # noqa: E402
+import experiment  # noqa: E402
 import lq_history_gains  # noqa: E402  (benchmark/lq_history_gains.py: a run's saved actor as a policy)
 
 
@@ -129,33 +131,37 @@ def main():
     p.add_argument("--steps", type=int, default=30000)
     p.add_argument("--histories", type=int, nargs="+", default=[0, 1, 4])
     p.add_argument("--updates", type=int, default=3000, help="the MLP's Adam updates")
-    p.add_argument("--max-episode-steps", type=int, default=100, help="episodes cut here (0: the env's own limit)")
+    p.add_argument("--max-episode-steps", type=int, default=None,
+                   help="episodes cut here (0: the env's own limit; default 100, with --policy the env's own limit)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--policy", type=Path, help="a run folder: actions from its saved actor, the env and noise its own")
     args = p.parse_args()
+    if args.max_episode_steps is None:
+        args.max_episode_steps = 0 if args.policy is not None else 100  # an agent's own data: its training episodes
     if args.steps < 100 or min(args.histories) < 0 or args.max_episode_steps < 0:
         sys.exit("history_info.py: --steps must be >= 100, every --histories value and --max-episode-steps >= 0")
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)  # the --policy actor's draws
-    policy, run_history, pad, std, actions = None, 0, "zero", 0.5, "uniform random"
+    policy, run_history, pad, actions = None, 0, "zero", "uniform random"
+    confounder = confounding.Confounder(args.confounder, std=0.5, rho=args.rho if args.confounder == "ar1" else 0.0)
     try:
         if args.policy is not None:
             policy, summary = lq_history_gains.load_policy(args.policy, sample=True)
             run = summary["args"]
-            args.env_id, args.confounder, args.rho = run["env_id"], run["confounder"], run.get("confounder_rho", 0.0)
-            run_history, pad, std = run.get("history", 0), run.get("history_pad", "zero"), run["confounder_std"]
+            confounder = experiment.confounder_from_args(types.SimpleNamespace(**run))  # the run's training noise
+            args.env_id, args.confounder, args.rho = run["env_id"], confounder.kind, confounder.rho
+            run_history, pad = run.get("history", 0), run.get("history_pad", "zero")
             actions = f"{args.policy.name}'s sampled"
-        if args.confounder not in ("iid", "ar1", "episodic"):
-            raise ValueError(f"the run's confounder is {args.confounder}: no hidden noise to measure")
-        confounder = confounding.Confounder(args.confounder, std=std, rho=args.rho if args.confounder == "ar1" else 0.0)
+        if confounder.kind not in ("iid", "ar1", "episodic"):
+            raise ValueError(f"the run's confounder is {confounder.kind}: no hidden noise to measure")
         cut = args.max_episode_steps or None
         rows = measure(args.env_id, confounder, args.steps, args.histories, args.seed, args.updates, cut, policy,
                        run_history, pad)
     except (gym.error.Error, OSError, KeyError, ValueError) as e:  # an unknown env id, a non-Box space, a bad run
         sys.exit(f"history_info.py: {e}")
     name = f"{args.confounder}" + (f" rho {args.rho}" if args.confounder == "ar1" else "")
-    print(f"{args.env_id}, {name} std {std}, {args.steps} {actions} steps (80% fit, 20% test), episodes cut at "
-          f"{cut or 'the env limit'}:")
+    print(f"{args.env_id}, {name} std {confounder.std}, {args.steps} {actions} steps (80% fit, 20% test), "
+          f"episodes cut at {cut or 'the env limit'}:")
     print("| history | obs dim | linear R^2 | MLP R^2 |\n|---|---|---|---|")
     for row in rows:
         print(f"| {row['history']} | {row['obs_dim']} | {row['linear_r2']:.3f} | {row['mlp_r2']:.3f} |")
