@@ -6,6 +6,7 @@ failed run does not stop the others, and the sweep exits non-zero naming the fai
 tables, Fig. 4) at its budget, or at --total-timesteps.
 """
 import argparse
+import math
 import os
 import shlex
 import shutil
@@ -108,7 +109,11 @@ def equal_hp_cells():
 
 
 MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1", "--confounder-rho", "0.95"],
-                   "episodic": ["--confounder", "episodic"]}
+                   "episodic": ["--confounder", "episodic"], "iidinnov": ["--confounder", "iid"]}
+# iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
+# reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
+MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
+MAP_ONLY = {"iidinnov": ("sac", "oracle")}  # a confounder with only some of the methods
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 
@@ -116,8 +121,8 @@ def mujoco_map_cells():
     """The map of issue 25: the effect of confounding is the oracle-minus-SAC gap under a confounder with memory
     minus the same gap under iid noise of the same std (report.py's difference-in-differences). The env of each cell
     is None: the sweep runs it on each of --env-ids, with MAP_BUDGETS' budget."""
-    same = ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3", "--confounder-std", "0.5",
-            "--eval-episodes", "20", "--eval-frequency", "5000"]
+    same = lambda c: ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3",  # noqa: E731
+                      "--confounder-std", str(MAP_STDS.get(c, 0.5)), "--eval-episodes", "20", "--eval-frequency", "5000"]
     methods = {"sac": ("sac", []), "oracle": ("sac", ["--critic-action", "executed"]),
                "sac_h1": ("sac", ["--history", "1"]), "sac_h4": ("sac", ["--history", "4"]),
                "sac_h16": ("sac", ["--history", "16"]), "sac_qiv": ("sac", ["--critic-action", "iv"]),
@@ -125,8 +130,8 @@ def mujoco_map_cells():
                "sac_h1_model_reset": ("sac", ["--history", "1", "--model-loss", "1", "--history-pad", "reset"]),
                "dosac": ("dosac", []),  # paper mode at SAC's width and learning rates (same)
                "dosac_own": ("dosac", ["--hidden-dim", "512", "--policy-lr", "1e-3", "--q-lr", "1e-3"])}
-    return {f"{c}_{m}": (None, algo, [*same, *MAP_CONFOUNDERS[c], *flags])
-            for c in MAP_CONFOUNDERS for m, (algo, flags) in methods.items()}
+    return {f"{c}_{m}": (None, algo, [*same(c), *MAP_CONFOUNDERS[c], *flags])
+            for c in MAP_CONFOUNDERS for m, (algo, flags) in methods.items() if m in MAP_ONLY.get(c, methods)}
 
 
 def bf16_parity_cells():

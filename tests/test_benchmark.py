@@ -482,11 +482,15 @@ def test_parity_table_pairs_seeds_and_bounds_the_difference():
 
 def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
-    (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H."""
+    (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, and
+    SAC and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2)."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert lines[0] == "mujoco-map: 30 runs, 0 already done, 30 to run"
-    assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line and "--confounder-std 0.5" in line
-               for line in lines[1:])
+    assert lines[0] == "mujoco-map: 32 runs, 0 already done, 32 to run"
+    assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line for line in lines[1:])
+    innov = [line for line in lines[1:] if "--exp-name iidinnov_" in line]
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in innov) == ["iidinnov_oracle", "iidinnov_sac"]
+    assert all("--confounder-std 0.1561 " in line and "--confounder iid" in line for line in innov)
+    assert all("--confounder-std 0.5 " in line for line in lines[1:] if line not in innov)
     oracle = next(line for line in lines if "--exp-name episodic_oracle " in line)
     assert "--confounder episodic --critic-action executed" in oracle
     assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in lines if "--exp-name ar1_sac " in line)
