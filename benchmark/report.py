@@ -348,7 +348,7 @@ def improvement_markdown(table_cells, baseline="sac", reps=REPS):
 MEMORY_CONFOUNDERS = ("ar1", "episodic")  # the mujoco-map's cells are named {confounder}_{method}
 
 
-def did(sac_mem, oracle_mem, sac_iid, oracle_iid):
+def did(sac_mem, oracle_mem, sac_iid, oracle_iid, weight=1.0):
     """The effect of confounding as a difference-in-differences: (oracle - SAC) under a confounder with memory minus
     (oracle - SAC) under iid noise of the same std, each a difference of seed means. Its 95% interval is Welch's t
     interval for this contrast of four independent means (standard error sqrt(sum s_i^2 / n_i), degrees of freedom
@@ -357,14 +357,16 @@ def did(sac_mem, oracle_mem, sac_iid, oracle_iid):
     standard errors (two-sided 5% test at 80% power). At 2-5 seeds a cell a percentile bootstrap is too narrow: on
     normal data with no effect (200 simulated sets each) its 95% interval held the true effect 78% of the time at 2
     seeds a cell, 85% at 3 and 90% at 5, Welch's 98%, 96% and 96%. Returns (effect, lo, hi, detectable); a cell with
-    fewer than 2 seeds has no variance, so no interval (nan)."""
+    fewer than 2 seeds has no variance, so no interval (nan). ``weight`` scales the second gap (the contrast
+    gap_mem - weight gap_iid; 0: the first gap alone)."""
     from scipy import stats
 
     arrays = [np.asarray(x, dtype=float) for x in (sac_mem, oracle_mem, sac_iid, oracle_iid)]
-    d = float((arrays[1].mean() - arrays[0].mean()) - (arrays[3].mean() - arrays[2].mean()))
+    d = float((arrays[1].mean() - arrays[0].mean()) - weight * (arrays[3].mean() - arrays[2].mean()))
     if min(len(x) for x in arrays) < 2:
         return d, float("nan"), float("nan"), float("nan")
-    v = np.array([x.var(ddof=1) / len(x) for x in arrays])  # each mean's squared standard error
+    scale = np.array([1.0, 1.0, weight**2, weight**2])
+    v = scale * np.array([x.var(ddof=1) / len(x) for x in arrays])  # each term's squared standard error
     se = float(np.sqrt(v.sum()))
     if se == 0.0:  # every run of every cell equal: the effect is known exactly
         return d, d, d, 0.0
@@ -395,6 +397,35 @@ DID_HOW = ("each the mean over seeds of its runs' mean evaluation return; the ef
 
 
 DID_COLUMNS = ["gap", "gap under iid", "effect [95% CI]", "detectable", ""]
+
+
+def scaled_row(sac, oracle, small, small_oracle, n="clean"):
+    """The residual-share account's test (docs/results.md, Reacher): if the clean cost of noise the critic cannot see
+    is linear in its variance, the oracle's lead over SAC under iid noise of std s is (s / s_0)^2 times its lead at
+    std s_0. The row: the gap at s with its Welch interval, the account's prediction, and the gap less the
+    prediction with the interval of ``did`` at that weight."""
+    r = (_std(small) / _std(sac)) ** 2
+    gap, lo, hi, _ = did(small[n]["scores"], small_oracle[n]["scores"], sac[n]["scores"], oracle[n]["scores"], 0.0)
+    d, dlo, dhi, mde = did(small[n]["scores"], small_oracle[n]["scores"], sac[n]["scores"], oracle[n]["scores"], r)
+    big = oracle[n]["mean"] - sac[n]["mean"]
+    verdict = "not resolved" if dlo <= 0 <= dhi else ("above the account" if dlo > 0 else "below the account")
+    return (f"| {n} | {_std(small):g} / {_std(sac):g} | {len(small['seeds'])}/{len(small_oracle['seeds'])}, "
+            f"{len(sac['seeds'])}/{len(oracle['seeds'])} | {gap:+.2f} [{lo:+.2f}, {hi:+.2f}] | {big:+.2f} | {r:.4f} "
+            f"| {r * big:+.2f} | {d:+.2f} [{dlo:+.2f}, {dhi:+.2f}] | {mde:.2f} | {verdict} |")
+
+
+def _std(cell):
+    """The training confounder's std of a cell whose runs share one."""
+    (std,) = {json.loads(t)["std"] for t in cell["train_confounder"]}
+    return std
+
+
+SCALED_HOW = ("gap = oracle minus SAC, each the mean over seeds of its runs' mean clean evaluation return, under iid "
+              "noise at the innovation's std s and at the map's std s_0; the account predicts the gap at s to be "
+              "(s / s_0)^2 times the gap at s_0. 95% Welch t intervals (the gap's over its two cells, the contrast's "
+              "over all four); detectable: the smallest contrast these seeds would detect (5% test, 80% power).")
+SCALED_COLUMNS = ["evaluation", "std s / s_0", "seeds (SAC/oracle at s, at s_0)", "gap at s [95% CI]", "gap at s_0",
+                  "(s / s_0)^2", "predicted gap at s", "gap less predicted [95% CI]", "detectable", ""]
 
 
 def section(title, text, columns, rows):
@@ -437,6 +468,11 @@ def map_markdown(table_cells, reps=REPS):
                              "gap = oracle (SAC with --critic-action executed) minus SAC, " + DID_HOW + " The gap under "
                              "iid is what learning on the executed action gives anyway.",
                              ["confounder", "evaluation", "seeds (SAC/oracle, iid)", *DID_COLUMNS], pairs)
+        small, small_oracle = get("iidinnov_sac"), get("iidinnov_oracle")
+        if small and small_oracle and sac_iid and oracle_iid:
+            lines += section(f"{e}: the oracle's lead under iid noise at the AR(1) innovation's std, against the "
+                             "residual-share account", SCALED_HOW, SCALED_COLUMNS,
+                             [scaled_row(sac_iid, oracle_iid, small, small_oracle)])
         if rows:
             lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
                              "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "

@@ -516,6 +516,41 @@ def test_every_map_method_has_a_figure_name_and_a_colour():
     assert all(m in report_py.METHOD_COLORS for m in methods), methods - set(report_py.METHOD_COLORS)
 
 
+def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
+    """Test that the residual-share section gives the oracle's lead at the smaller iid std with Welch's two-sample
+    interval, predicts it as (s / s_0)^2 times the lead at s_0, tests the difference with one Welch interval over the
+    four cells (the s_0 cells' variances scaled by the ratio squared), says which side of the account a resolved
+    difference lies on, and appears only where all four cells are there."""
+    from scipy import stats
+
+    rng = np.random.default_rng(1)
+
+    def cell(scores, std):
+        return {"seeds": list(range(len(scores))), "train_confounder": [json.dumps({"kind": "iid", "std": std})],
+                "clean": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1},
+                "confounded": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1}}
+    sac, oracle = rng.normal(-8.0, 0.3, 5), rng.normal(-4.0, 0.3, 5)  # a lead of about 4 at std 0.5
+    small_sac, small_oracle = rng.normal(-5.0, 0.1, 10), rng.normal(-4.0, 0.1, 10)  # about 1 at 0.25: 4 x 0.25
+    cells = {("iid_sac", "Reacher-v4"): cell(sac, 0.5), ("iid_oracle", "Reacher-v4"): cell(oracle, 0.5),
+             ("iidinnov_sac", "Reacher-v4"): cell(small_sac, 0.25),
+             ("iidinnov_oracle", "Reacher-v4"): cell(small_oracle, 0.25)}
+    row = next(line for line in report_py.map_markdown(cells, reps=50) if line.startswith("| clean | 0.25 / 0.5 |"))
+    gap, big = small_oracle.mean() - small_sac.mean(), oracle.mean() - sac.mean()
+    ci = stats.ttest_ind(small_oracle, small_sac, equal_var=False).confidence_interval()
+    assert f"| 10/10, 5/5 | {gap:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] | {big:+.2f} | 0.2500 | {0.25 * big:+.2f} |" in row
+    d, lo, hi, _ = report_py.did(small_sac, small_oracle, sac, oracle, 0.25)
+    v = np.array([small_sac.var(ddof=1) / 10, small_oracle.var(ddof=1) / 10,
+                  0.0625 * sac.var(ddof=1) / 5, 0.0625 * oracle.var(ddof=1) / 5])
+    df = v.sum() ** 2 / (v**2 / np.array([9, 9, 4, 4])).sum()
+    assert d == pytest.approx(gap - 0.25 * big) and hi - d == pytest.approx(stats.t.ppf(0.975, df) * np.sqrt(v.sum()))
+    assert f"| {d:+.2f} [{lo:+.2f}, {hi:+.2f}] |" in row and row.endswith("| not resolved |")  # the account holds
+    level = {**cells, ("iidinnov_oracle", "Reacher-v4"): cell(small_sac + rng.normal(0, 0.1, 10), 0.25)}
+    row = next(line for line in report_py.map_markdown(level, reps=50) if line.startswith("| clean | 0.25 / 0.5 |"))
+    assert row.endswith("| below the account |")  # no lead at the small std where the account predicts about 1
+    del cells[("iid_oracle", "Reacher-v4")]
+    assert not any("residual-share" in line for line in report_py.map_markdown(cells, reps=50))
+
+
 def test_difference_in_differences_and_its_table(tmp_path):
     """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
     is Welch's (centred on it, half-width t_0.975 standard errors at the Welch-Satterthwaite degrees of freedom),
