@@ -516,6 +516,14 @@ def test_every_map_method_has_a_figure_name_and_a_colour():
     assert all(m in report_py.METHOD_COLORS for m in methods), methods - set(report_py.METHOD_COLORS)
 
 
+def map_cell(scores, std=0.5):
+    """A report cell of the map whose runs score ``scores`` clean and under the noise, trained under iid noise of
+    ``std``."""
+    return {"seeds": list(range(len(scores))), "train_confounder": [json.dumps({"kind": "iid", "std": std})],
+            "clean": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1},
+            "confounded": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1}}
+
+
 def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
     """Test that the residual-share section gives the oracle's lead at the smaller iid std with Welch's two-sample
     interval, predicts it as (s / s_0)^2 times the lead at s_0, tests the difference with one Welch interval over the
@@ -525,15 +533,11 @@ def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
 
     rng = np.random.default_rng(1)
 
-    def cell(scores, std):
-        return {"seeds": list(range(len(scores))), "train_confounder": [json.dumps({"kind": "iid", "std": std})],
-                "clean": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1},
-                "confounded": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1}}
     sac, oracle = rng.normal(-8.0, 0.3, 5), rng.normal(-4.0, 0.3, 5)  # a lead of about 4 at std 0.5
     small_sac, small_oracle = rng.normal(-5.0, 0.1, 10), rng.normal(-4.0, 0.1, 10)  # about 1 at 0.25: 4 x 0.25
-    cells = {("iid_sac", "Reacher-v4"): cell(sac, 0.5), ("iid_oracle", "Reacher-v4"): cell(oracle, 0.5),
-             ("iidinnov_sac", "Reacher-v4"): cell(small_sac, 0.25),
-             ("iidinnov_oracle", "Reacher-v4"): cell(small_oracle, 0.25)}
+    cells = {("iid_sac", "Reacher-v4"): map_cell(sac, 0.5), ("iid_oracle", "Reacher-v4"): map_cell(oracle, 0.5),
+             ("iidinnov_sac", "Reacher-v4"): map_cell(small_sac, 0.25),
+             ("iidinnov_oracle", "Reacher-v4"): map_cell(small_oracle, 0.25)}
     row = next(line for line in report_py.map_markdown(cells, reps=50) if line.startswith("| clean | 0.25 / 0.5 |"))
     gap, big = small_oracle.mean() - small_sac.mean(), oracle.mean() - sac.mean()
     ci = stats.ttest_ind(small_oracle, small_sac, equal_var=False).confidence_interval()
@@ -544,7 +548,7 @@ def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
     df = v.sum() ** 2 / (v**2 / np.array([9, 9, 4, 4])).sum()
     assert d == pytest.approx(gap - 0.25 * big) and hi - d == pytest.approx(stats.t.ppf(0.975, df) * np.sqrt(v.sum()))
     assert f"| {d:+.2f} [{lo:+.2f}, {hi:+.2f}] |" in row and row.endswith("| not resolved |")  # the account holds
-    level = {**cells, ("iidinnov_oracle", "Reacher-v4"): cell(small_sac + rng.normal(0, 0.1, 10), 0.25)}
+    level = {**cells, ("iidinnov_oracle", "Reacher-v4"): map_cell(small_sac + rng.normal(0, 0.1, 10), 0.25)}
     row = next(line for line in report_py.map_markdown(level, reps=50) if line.startswith("| clean | 0.25 / 0.5 |"))
     assert row.endswith("| below the account |")  # no lead at the small std where the account predicts about 1
     del cells[("iid_oracle", "Reacher-v4")]
@@ -577,13 +581,9 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert 0.93 <= np.mean(held) <= 1.0  # the true effect is 1.0; 2 seeds a cell
     assert np.isnan(report_py.did([1.0], [2.0, 3.0], [0.0, 1.0], [1.0, 2.0])[1])  # one seed: no interval
 
-    def cell(scores):
-        return {"seeds": list(range(len(scores))),
-                "clean": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1},
-                "confounded": {"scores": list(scores), "mean": float(np.mean(scores)), "se": 0.1}}
-    cells = {("iid_sac", "Reacher-v4"): cell(sac_i), ("iid_oracle", "Reacher-v4"): cell(oracle_i),
-             ("episodic_sac", "Reacher-v4"): cell(sac_m), ("episodic_oracle", "Reacher-v4"): cell(oracle_m),
-             ("episodic_sac_h4", "Reacher-v4"): cell(oracle_m + 1.0)}
+    cells = {("iid_sac", "Reacher-v4"): map_cell(sac_i), ("iid_oracle", "Reacher-v4"): map_cell(oracle_i),
+             ("episodic_sac", "Reacher-v4"): map_cell(sac_m), ("episodic_oracle", "Reacher-v4"): map_cell(oracle_m),
+             ("episodic_sac_h4", "Reacher-v4"): map_cell(oracle_m + 1.0)}
     md = "\n".join(report_py.map_markdown(cells, reps=200))
     row = next(line for line in md.splitlines() if line.startswith("| episodic | clean |"))
     assert f"{expected:+.2f} [" in row and row.endswith("oracle gains more |") and "| 8/8, iid 8/8 |" in row
@@ -595,13 +595,13 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert next(line for line in without_iid.splitlines() if line.startswith("| episodic_sac_h4 |")) == h4
     assert "gain over SAC" not in md  # no iid_sac_h4 cell: no control for the method's gain
     h4_iid = sac_i[:5] + 0.5  # fewer seeds than SAC's iid cell: the row counts each of the four cells
-    gains = "\n".join(report_py.map_markdown({**cells, ("iid_sac_h4", "Reacher-v4"): cell(h4_iid)}, reps=200))
+    gains = "\n".join(report_py.map_markdown({**cells, ("iid_sac_h4", "Reacher-v4"): map_cell(h4_iid)}, reps=200))
     row = next(line for line in gains.splitlines() if line.startswith("| sac_h4 | episodic | clean |"))
     gain = ((oracle_m + 1.0).mean() - sac_m.mean()) - (h4_iid.mean() - sac_i.mean())
     gaps = f"{(oracle_m + 1.0).mean() - sac_m.mean():+.2f} | {h4_iid.mean() - sac_i.mean():+.2f}"
     assert f"| 8/8, iid 8/5 | {gaps} | {gain:+.2f} [" in row
     assert row.endswith("sac_h4 gains more |")  # its gain over SAC about 4 under memory noise, 0.5 under iid
-    one_seed = "\n".join(report_py.map_markdown({**cells, ("iid_sac", "Reacher-v4"): cell(sac_i[:1])}, reps=200))
+    one_seed = "\n".join(report_py.map_markdown({**cells, ("iid_sac", "Reacher-v4"): map_cell(sac_i[:1])}, reps=200))
     row = next(line for line in one_seed.splitlines() if line.startswith("| episodic | clean |"))
     assert row.endswith("(no interval) | n/a | a cell with one seed: a pilot, not resolved |")
 
@@ -614,6 +614,6 @@ def test_difference_in_differences_and_its_table(tmp_path):
 
     one_env = plt.imread(tmp_path / "map_returns.png").shape
     (tmp_path / "two").mkdir()  # a row of panels per env, also for an env without the iid control
-    report_py.map_plot({**cells, ("episodic_sac", "Hopper-v4"): cell(sac_m)}, tmp_path / "two")
+    report_py.map_plot({**cells, ("episodic_sac", "Hopper-v4"): map_cell(sac_m)}, tmp_path / "two")
     two_envs = plt.imread(tmp_path / "two" / "map_returns.png").shape
     assert two_envs[0] > 1.8 * one_env[0] and two_envs[1] == one_env[1]
