@@ -121,8 +121,10 @@ def mujoco_map_cells():
     """The map of issue 25: the effect of confounding is the oracle-minus-SAC gap under a confounder with memory
     minus the same gap under iid noise of the same std (report.py's difference-in-differences). The env of each cell
     is None: the sweep runs it on each of --env-ids, with MAP_BUDGETS' budget."""
-    same = lambda c: ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3",  # noqa: E731
-                      "--confounder-std", str(MAP_STDS.get(c, 0.5)), "--eval-episodes", "20", "--eval-frequency", "5000"]
+    def same(c):
+        return ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3", "--confounder-std",
+                str(MAP_STDS.get(c, 0.5)), "--eval-episodes", "20", "--eval-frequency", "5000"]
+
     methods = {"sac": ("sac", []), "oracle": ("sac", ["--critic-action", "executed"]),
                "sac_h1": ("sac", ["--history", "1"]), "sac_h4": ("sac", ["--history", "4"]),
                "sac_h16": ("sac", ["--history", "16"]), "sac_qiv": ("sac", ["--critic-action", "iv"]),

@@ -532,7 +532,6 @@ def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
     from scipy import stats
 
     rng = np.random.default_rng(1)
-
     sac, oracle = rng.normal(-8.0, 0.3, 5), rng.normal(-4.0, 0.3, 5)  # a lead of about 4 at std 0.5
     small_sac, small_oracle = rng.normal(-5.0, 0.1, 10), rng.normal(-4.0, 0.1, 10)  # about 1 at 0.25: 4 x 0.25
     cells = {("iid_sac", "Reacher-v4"): map_cell(sac, 0.5), ("iid_oracle", "Reacher-v4"): map_cell(oracle, 0.5),
