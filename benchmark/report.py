@@ -420,6 +420,26 @@ def _std(cell):
     return std
 
 
+def cost_row(c, method, cell, clean_sac, n="clean"):
+    """What training under confounder c costs a method, evaluated without noise: its mean return less that of SAC
+    trained without noise, with the Welch interval of ``did`` at weight 0 (the first gap alone)."""
+    d, lo, hi, mde = did(clean_sac[n]["scores"], cell[n]["scores"], clean_sac[n]["scores"], cell[n]["scores"], 0.0)
+    if np.isnan(lo):  # a cell with one seed
+        interval, verdict = f"{d:+.2f} (no interval) | n/a", "a cell with one seed: a pilot, not resolved"
+    else:
+        interval = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
+        verdict = "not resolved" if lo <= 0 <= hi else ("below SAC without noise" if hi < 0 else "above SAC without noise")
+    return (f"| {c} | {method} | {len(cell['seeds'])}/{len(clean_sac['seeds'])} | {cell[n]['mean']:.2f} "
+            f"| {clean_sac[n]['mean']:.2f} | {interval} | {verdict} |")
+
+
+COST_HOW = ("Each the mean over seeds of its runs' mean clean evaluation return: a method trained under the noise "
+            "(std 0.5) against SAC trained without it (cell none_sac), the same budget and seeds. 95% Welch t interval; "
+            "detectable: the smallest difference these seeds would detect (5% test, 80% power).")
+COST_COLUMNS = ["trained under", "method", "seeds (method/without noise)", "clean", "SAC without noise, clean",
+                "difference [95% CI]", "detectable", ""]
+
+
 SCALED_HOW = ("gap = oracle minus SAC, each the mean over seeds of its runs' mean clean evaluation return, under iid "
               "noise at the innovation's std s and at the map's std s_0; the account predicts the gap at s to be "
               "(s / s_0)^2 times the gap at s_0. 95% Welch t intervals (the gap's over its two cells, the contrast's "
@@ -473,6 +493,12 @@ def map_markdown(table_cells, reps=REPS):
             lines += section(f"{e}: the oracle's lead under iid noise at the AR(1) innovation's std, against the "
                              "residual-share account", SCALED_HOW, SCALED_COLUMNS,
                              [scaled_row(sac_iid, oracle_iid, small, small_oracle)])
+        clean_sac = get("none_sac")
+        costs = [cost_row(c, m, get(f"{c}_{m}"), clean_sac) for c in ("iid", *MEMORY_CONFOUNDERS)
+                 for m in ("sac", "oracle") if clean_sac and get(f"{c}_{m}")]
+        if costs:
+            lines += section(f"{e}: what training under each noise costs, against SAC trained without it", COST_HOW,
+                             COST_COLUMNS, costs)
         if rows:
             lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
                              "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "

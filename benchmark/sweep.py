@@ -109,11 +109,14 @@ def equal_hp_cells():
 
 
 MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1", "--confounder-rho", "0.95"],
-                   "episodic": ["--confounder", "episodic"], "iidinnov": ["--confounder", "iid"]}
+                   "episodic": ["--confounder", "episodic"], "iidinnov": ["--confounder", "iid"],
+                   "none": ["--confounder", "none"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
-MAP_ONLY = {"iidinnov": ("sac", "oracle")}  # a confounder with only some of the methods
+# none: SAC trained without noise, the reference for what training under each noise costs (its evaluation under
+# noise is the appendix protocol's iid at std 0.5); its oracle would be SAC itself
+MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",)}  # a confounder with only some of the methods
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 

@@ -482,10 +482,13 @@ def test_parity_table_pairs_seeds_and_bounds_the_difference():
 
 def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
-    (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, and
-    SAC and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2)."""
+    (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, SAC
+    and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), and SAC
+    alone trained without noise."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert lines[0] == "mujoco-map: 32 runs, 0 already done, 32 to run"
+    assert lines[0] == "mujoco-map: 33 runs, 0 already done, 33 to run"
+    clean = [line for line in lines[1:] if "--confounder none" in line]
+    assert len(clean) == 1 and "--exp-name none_sac " in clean[0] and "--critic-action" not in clean[0]
     assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line for line in lines[1:])
     innov = [line for line in lines[1:] if "--exp-name iidinnov_" in line]
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in innov) == ["iidinnov_oracle", "iidinnov_sac"]
@@ -552,6 +555,32 @@ def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
     assert row.endswith("| below the account |")  # no lead at the small std where the account predicts about 1
     del cells[("iid_oracle", "Reacher-v4")]
     assert not any("residual-share" in line for line in report_py.map_markdown(cells, reps=50))
+
+
+def test_noise_cost_rows_compare_each_cell_with_sac_trained_without_noise():
+    """Test that the map's cost section gives each of SAC and the oracle trained under a noise, evaluated clean,
+    less SAC trained without noise, with Welch's two-sample interval, a verdict on each side, no interval for a
+    one-seed cell, and no section without the noise-free cell."""
+    from scipy import stats
+
+    rng = np.random.default_rng(2)
+    clean, iid_sac, ar1_oracle = rng.normal(10.0, 1.0, 5), rng.normal(4.0, 1.0, 4), rng.normal(10.5, 1.0, 3)
+    cells = {("none_sac", "Ant-v4"): map_cell(clean), ("iid_sac", "Ant-v4"): map_cell(iid_sac),
+             ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("episodic_sac", "Ant-v4"): map_cell([3.0])}
+    lines = report_py.map_markdown(cells, reps=50)
+    row = lambda c, m: next(line for line in lines if line.startswith(f"| {c} | {m} |"))  # noqa: E731
+    for (c, m), x, verdict in ((("iid", "sac"), iid_sac, "below SAC without noise"),
+                               (("ar1", "oracle"), ar1_oracle, "not resolved")):
+        ci = stats.ttest_ind(x, clean, equal_var=False).confidence_interval()
+        d = x.mean() - clean.mean()
+        assert f"| {len(x)}/5 | {x.mean():.2f} | {clean.mean():.2f} | {d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] |" in row(c, m)
+        assert row(c, m).endswith(f"| {verdict} |")
+    assert row("episodic", "sac").endswith("| n/a | a cell with one seed: a pilot, not resolved |")
+    above = {**cells, ("iid_sac", "Ant-v4"): map_cell(clean + 5.0 + rng.normal(0, 0.1, 5))}
+    assert next(line for line in report_py.map_markdown(above, reps=50)
+                if line.startswith("| iid | sac |")).endswith("| above SAC without noise |")
+    del cells[("none_sac", "Ant-v4")]
+    assert not any("trained without it" in line for line in report_py.map_markdown(cells, reps=50))
 
 
 def test_difference_in_differences_and_its_table(tmp_path):
