@@ -568,7 +568,10 @@ def test_noise_cost_rows_compare_each_cell_with_sac_trained_without_noise():
     cells = {("none_sac", "Ant-v4"): map_cell(clean), ("iid_sac", "Ant-v4"): map_cell(iid_sac),
              ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("episodic_sac", "Ant-v4"): map_cell([3.0])}
     lines = report_py.map_markdown(cells, reps=50)
-    row = lambda c, m: next(line for line in lines if line.startswith(f"| {c} | {m} |"))  # noqa: E731
+
+    def row(c, m):
+        return next(line for line in lines if line.startswith(f"| {c} | {m} |"))
+
     for (c, m), x, verdict in ((("iid", "sac"), iid_sac, "below SAC without noise"),
                                (("ar1", "oracle"), ar1_oracle, "not resolved")):
         ci = stats.ttest_ind(x, clean, equal_var=False).confidence_interval()
