@@ -375,19 +375,25 @@ def did(sac_mem, oracle_mem, sac_iid, oracle_iid, weight=1.0):
     return d, d - half, d + half, float(stats.t.ppf(0.975, df) + stats.t.ppf(0.80, df)) * se
 
 
+def contrast_cells(d, lo, hi, mde, above, below):
+    """A contrast's last cells in a report row, from ``did``'s (d, lo, hi, detectable): the estimate with its interval,
+    the detectable effect and the verdict (``above`` where the interval is above 0, ``below`` where it is below);
+    did() gives no interval where a cell has one seed."""
+    if np.isnan(lo):
+        return f"{d:+.2f} (no interval) | n/a | a cell with one seed: a pilot, not resolved"
+    verdict = "not resolved" if lo <= 0 <= hi else (above if lo > 0 else below)
+    return f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | {verdict}"
+
+
 def did_row(first, n, sac, other, sac_iid, other_iid, name):
     """The cells of one difference-in-differences row, evaluation n: (other - SAC) under memory noise minus the same
     under iid, its Welch interval, what the seeds could detect and the verdict ("{name} gains more" where it
     resolves above 0)."""
     d, lo, hi, mde = did(sac[n]["scores"], other[n]["scores"], sac_iid[n]["scores"], other_iid[n]["scores"])
     gap, gap_iid = other[n]["mean"] - sac[n]["mean"], other_iid[n]["mean"] - sac_iid[n]["mean"]
-    if np.isnan(lo):  # did() gives no interval where a cell has one seed
-        interval, verdict = "(no interval) | n/a", "a cell with one seed: a pilot, not resolved"
-    else:
-        interval = f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
-        verdict = "not resolved" if lo <= 0 <= hi else (f"{name} gains more" if lo > 0 else "SAC gains more")
     seeds = f"{len(sac['seeds'])}/{len(other['seeds'])}, iid {len(sac_iid['seeds'])}/{len(other_iid['seeds'])}"
-    return f"| {first} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | {d:+.2f} {interval} | {verdict} |"
+    return (f"| {first} | {n} | {seeds} | {gap:+.2f} | {gap_iid:+.2f} | "
+            f"{contrast_cells(d, lo, hi, mde, f'{name} gains more', 'SAC gains more')} |")
 
 
 DID_HOW = ("each the mean over seeds of its runs' mean evaluation return; the effect = the gap under the memory "
@@ -424,13 +430,9 @@ def cost_row(c, method, cell, clean_sac, n="clean"):
     """What training under confounder c costs a method, evaluated without noise: its mean return less that of SAC
     trained without noise, with the Welch interval of ``did`` at weight 0 (the first gap alone)."""
     d, lo, hi, mde = did(clean_sac[n]["scores"], cell[n]["scores"], clean_sac[n]["scores"], cell[n]["scores"], 0.0)
-    if np.isnan(lo):  # a cell with one seed
-        interval, verdict = f"{d:+.2f} (no interval) | n/a", "a cell with one seed: a pilot, not resolved"
-    else:
-        interval = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f}"
-        verdict = "not resolved" if lo <= 0 <= hi else ("below SAC without noise" if hi < 0 else "above SAC without noise")
     return (f"| {c} | {method} | {len(cell['seeds'])}/{len(clean_sac['seeds'])} | {cell[n]['mean']:.2f} "
-            f"| {clean_sac[n]['mean']:.2f} | {interval} | {verdict} |")
+            f"| {clean_sac[n]['mean']:.2f} | "
+            f"{contrast_cells(d, lo, hi, mde, 'above SAC without noise', 'below SAC without noise')} |")
 
 
 COST_HOW = ("Each the mean over seeds of its runs' mean clean evaluation return: a method trained under the noise "
