@@ -414,10 +414,9 @@ def scaled_row(sac, oracle, small, small_oracle, n="clean"):
     gap, lo, hi, _ = did(small[n]["scores"], small_oracle[n]["scores"], sac[n]["scores"], oracle[n]["scores"], 0.0)
     d, dlo, dhi, mde = did(small[n]["scores"], small_oracle[n]["scores"], sac[n]["scores"], oracle[n]["scores"], r)
     big = oracle[n]["mean"] - sac[n]["mean"]
-    verdict = "not resolved" if dlo <= 0 <= dhi else ("above the account" if dlo > 0 else "below the account")
     return (f"| {n} | {_std(small):g} / {_std(sac):g} | {len(small['seeds'])}/{len(small_oracle['seeds'])}, "
             f"{len(sac['seeds'])}/{len(oracle['seeds'])} | {gap:+.2f} [{lo:+.2f}, {hi:+.2f}] | {big:+.2f} | {r:.4f} "
-            f"| {r * big:+.2f} | {d:+.2f} [{dlo:+.2f}, {dhi:+.2f}] | {mde:.2f} | {verdict} |")
+            f"| {r * big:+.2f} | {contrast_cells(d, dlo, dhi, mde, 'above the account', 'below the account')} |")
 
 
 def _std(cell):

@@ -553,6 +553,9 @@ def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
     level = {**cells, ("iidinnov_oracle", "Reacher-v4"): map_cell(small_sac + rng.normal(0, 0.1, 10), 0.25)}
     row = next(line for line in report_py.map_markdown(level, reps=50) if line.startswith("| clean | 0.25 / 0.5 |"))
     assert row.endswith("| below the account |")  # no lead at the small std where the account predicts about 1
+    pilot = {**cells, ("iidinnov_sac", "Reacher-v4"): map_cell(small_sac[:1], 0.25)}  # one seed: no interval
+    row = next(line for line in report_py.map_markdown(pilot, reps=50) if line.startswith("| clean | 0.25 / 0.5 |"))
+    assert row.endswith("| n/a | a cell with one seed: a pilot, not resolved |")
     del cells[("iid_oracle", "Reacher-v4")]
     assert not any("residual-share" in line for line in report_py.map_markdown(cells, reps=50))
 
