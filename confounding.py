@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 __all__ = [
+    "CTRL_COSTS",
     "KINDS",
     "LQ_ID",
     "Confounder",
@@ -51,6 +52,11 @@ KINDS = ("none", "iid", "ar1", "episodic", "ma", "replace")
 """Confounder kinds: ``none`` clean; ``iid`` the paper's; ``ar1``, ``episodic`` and ``ma`` carry memory (a backdoor
 path opens); ``replace`` is Tessler et al.'s action-robustness perturbation, a control, not a confounder."""
 
+CTRL_COSTS = ("executed", "nominal")
+"""Which action the env's control cost is charged on: ``executed`` (the env's own reward, on a + u) or ``nominal``
+(on a: the noise's own control cost refunded, a training-only device to tell what the noise costs from what it
+confounds; docs/confounders.md)."""
+
 LQ_ID = "ConfoundedLQ-v0"
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +72,7 @@ class Confounder:
     ma_average: bool = False
     shared: bool = False
     prob: float = 0.0
+    ctrl_cost: str = "executed"
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -80,6 +87,8 @@ class Confounder:
             raise ValueError(f"confounder horizon H must be >= 0, got {self.horizon}")
         if not 0 <= self.prob <= 1:
             raise ValueError(f"confounder prob (alpha) must lie in [0, 1], got {self.prob}")
+        if self.ctrl_cost not in CTRL_COSTS:
+            raise ValueError(f"confounder ctrl_cost must be one of {', '.join(CTRL_COSTS)}, got {self.ctrl_cost!r}")
 
     @property
     def marginal_std(self) -> float:
@@ -110,7 +119,9 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     ``shared`` draws one scalar per step and broadcasts it to every action dimension (Swamy et al.'s setting).
     The sum is clipped to the action bounds unless ``clip=False``. ``info["u"]`` and ``info["executed_action"]``
-    report what was added and what was sent. Randomness comes from the wrapper's own generator, seeded by ``seed``
+    report what was added and what was sent. With ``ctrl_cost="nominal"`` the reward is the env's own with its
+    control cost moved from the executed action to the nominal one, ``r + c(a~_t) - c(a_t)`` for the env's
+    ``control_cost`` c (MuJoCo locomotion tasks have one): the noise no longer pays for itself. Randomness comes from the wrapper's own generator, seeded by ``seed``
     and reseeded by ``reset(seed=...)``, independent of the environment's.
 
     Example:
@@ -135,13 +146,18 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         ma_average: bool = False,
         shared: bool = False,
         prob: float = 0.0,
+        ctrl_cost: str = "executed",
     ):
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"ConfoundedAction needs a Box action space, got {type(env.action_space).__name__}")
+        if ctrl_cost == "nominal" and not callable(getattr(env.unwrapped, "control_cost", None)):
+            raise ValueError(f"ctrl_cost 'nominal' needs an env with a control_cost(action) method (MuJoCo locomotion: "
+                             f"Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer); {env.unwrapped} has none")
         gym.utils.RecordConstructorArgs.__init__(self, kind=kind, mean=mean, std=std, rho=rho, clip=clip, seed=seed,
-                                                 horizon=horizon, ma_average=ma_average, shared=shared, prob=prob)
+                                                 horizon=horizon, ma_average=ma_average, shared=shared, prob=prob,
+                                                 ctrl_cost=ctrl_cost)
         gym.Wrapper.__init__(self, env)
-        self.confounder = Confounder(kind, mean, std, rho, clip, horizon, ma_average, shared, prob)
+        self.confounder = Confounder(kind, mean, std, rho, clip, horizon, ma_average, shared, prob, ctrl_cost)
         self.rng = np.random.default_rng(seed)
         self.u = np.zeros(env.action_space.shape)
         self._history = np.zeros((horizon + 1, *env.action_space.shape))
@@ -194,7 +210,11 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
         executed = self._advance(action)
-        obs, reward, terminated, truncated, info = self.env.step(executed.astype(self.action_space.dtype))
+        sent = executed.astype(self.action_space.dtype)
+        obs, reward, terminated, truncated, info = self.env.step(sent)
+        if self.confounder.ctrl_cost == "nominal":
+            cost = self.env.unwrapped.control_cost
+            reward = reward + cost(sent) - cost(action)
         info["u"] = self.u.copy()
         info["executed_action"] = executed.copy()
         return obs, reward, terminated, truncated, info
@@ -430,9 +450,11 @@ def make(env_id: str, confounder: Confounder, seed: int | None = None, history: 
 
 def _make_confounded(env_id: str, confounder: Confounder, seed: int | None, **kwargs) -> gym.Env:
     if env_id == LQ_ID:
-        if confounder.kind not in ("none", "iid", "ar1", "episodic") or confounder.mean != 0.0 or confounder.shared:
+        if (confounder.kind not in ("none", "iid", "ar1", "episodic") or confounder.mean != 0.0 or confounder.shared
+                or confounder.ctrl_cost != "executed"):
             raise ValueError(f"{LQ_ID} carries its own zero-mean AR(1) confounder: use --confounder none, iid, ar1 or "
-                             f"episodic (rho 1) with mean 0 (got {confounder.kind}, mean {confounder.mean})")
+                             f"episodic (rho 1) with mean 0 and its control cost where it is (got {confounder.kind}, mean "
+                             f"{confounder.mean}, ctrl_cost {confounder.ctrl_cost})")
         sigma = 0.0 if confounder.kind == "none" else confounder.std
         rho = {"ar1": confounder.rho, "episodic": 1.0}.get(confounder.kind, 0.0)
         return gym.make(env_id, sigma=sigma, rho=rho, **kwargs)

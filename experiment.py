@@ -113,6 +113,9 @@ class RunArgs:
     """one scalar draw broadcast to every action dimension (Swamy et al. 2022)"""
     confounder_prob: float = 0.0
     """replace: probability alpha that the executed action is uniform in the box (Tessler et al. 2019)"""
+    confounder_ctrl_cost: str = "executed"
+    """training only: charge the env's control cost on the executed action (executed: the env's own reward) or on
+    the nominal one (nominal: the noise's own cost refunded; MuJoCo locomotion envs); evaluation scores the env's own"""
     history: int = 0
     """the agent observes its last H transitions (observation, its own nominal action, a has-past mask) beside s_t,
     in training and evaluation (confounding.History, outside the confounder); 0: memoryless, as in the paper"""
@@ -152,15 +155,17 @@ def confounder_from_args(args, evaluation: bool = False) -> Confounder:
     """The training confounder from a script's ``--confounder-*`` flags, or with ``evaluation`` the one the
     confounded evaluation uses: each ``--eval-confounder-*`` flag where given, else the training value; when
     training is clean and no evaluation kind is given, the paper's ``iid`` (so ``--confounder none`` alone gives
-    the appendix protocol: train clean, evaluate clean and confounded)."""
+    the appendix protocol: train clean, evaluate clean and confounded); the evaluation always charges the env's
+    control cost on the executed action (``ctrl_cost`` is a training-only device)."""
     train = Confounder(args.confounder, args.confounder_mean, args.confounder_std, args.confounder_rho,
                        args.confounder_clip, args.confounder_horizon, args.confounder_ma_average,
-                       args.confounder_shared, args.confounder_prob)
+                       args.confounder_shared, args.confounder_prob, args.confounder_ctrl_cost)
     if not evaluation:
         return train
     kind = args.eval_confounder or ("iid" if train.kind == "none" else train.kind)
     pick = {f: getattr(args, f"eval_confounder_{f}") for f in ("mean", "std", "rho", "horizon", "prob")}
-    return dataclasses.replace(train, kind=kind, **{f: v for f, v in pick.items() if v is not None})
+    # the evaluation scores the env's own reward: its control cost on the executed action
+    return dataclasses.replace(train, kind=kind, ctrl_cost="executed", **{f: v for f, v in pick.items() if v is not None})
 
 
 def check_args(args, choices: dict | None = None, minimum: dict | None = None,

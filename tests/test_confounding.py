@@ -1,4 +1,6 @@
 """The confounder wrapper: statistics, memory, clipping, seeding, validation, gymnasium's env checker."""
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -146,6 +148,8 @@ def test_same_seed_same_noise(kind):
         (dict(horizon=-1), "horizon H must be >= 0"),
         (dict(prob=1.5), r"prob \(alpha\) must lie in \[0, 1\]"),
         (dict(prob=-0.1), r"prob \(alpha\) must lie in \[0, 1\]"),
+        (dict(ctrl_cost="both"), "ctrl_cost must be one of executed, nominal, got 'both'"),
+        (dict(ctrl_cost="nominal"), r"ctrl_cost 'nominal' needs an env with a control_cost\(action\) method"),
     ],
 )
 def test_bad_parameters_rejected(kw, match):
@@ -301,7 +305,7 @@ def test_spec_records_every_argument_and_remakes_the_same_confounder():
     """Test that the wrapper's spec (gymnasium's RecordConstructorArgs) records every constructor argument, so that
     gym.make(env.spec) rebuilds the same confounder, stream included."""
     kwargs = {"kind": "ma", "mean": 0.1, "std": 0.3, "rho": 0.5, "clip": False, "seed": 3, "horizon": 2,
-              "ma_average": True, "shared": True, "prob": 0.2}
+              "ma_average": True, "shared": True, "prob": 0.2, "ctrl_cost": "executed"}
     env = ConfoundedAction(gym.make("Pendulum-v1"), **kwargs)
     assert env.spec.additional_wrappers[-1].kwargs == kwargs
     again = gym.make(env.spec)
@@ -311,6 +315,33 @@ def test_spec_records_every_argument_and_remakes_the_same_confounder():
         e.reset(seed=5)
         streams.append([e.step(np.zeros(1, np.float32))[-1]["u"] for _ in range(5)])
     np.testing.assert_array_equal(streams[0], streams[1])
+
+
+def test_nominal_ctrl_cost_moves_the_control_cost_from_the_executed_action_to_the_nominal_one():
+    """Test that with ctrl_cost nominal Ant-v4 runs exactly as with its own reward (the same observations, noise
+    and ends) and each reward differs by the move of its control cost: with a zero nominal action the env's whole
+    reward_ctrl (charged on a + u) is refunded, with another Ant-v4's 0.5 |a|^2 is charged instead; that make
+    passes the field through and the spec remakes it."""
+    cfg = confounding.Confounder("iid", std=0.5)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(40, 8)).astype(np.float32)
+    actions[:20] = 0.0
+    steps = {}
+    for ctrl_cost in confounding.CTRL_COSTS:
+        env = confounding.make("Ant-v4", dataclasses.replace(cfg, ctrl_cost=ctrl_cost), seed=1)
+        assert env.confounder.ctrl_cost == ctrl_cost and gym.make(env.spec).confounder == env.confounder
+        env.reset(seed=2)
+        steps[ctrl_cost] = [env.step(a) for a in actions]
+    refund = []
+    for a, (obs, r, term, trunc, info), (obs2, r2, term2, trunc2, info2) in zip(actions, *steps.values()):
+        np.testing.assert_array_equal(obs, obs2)
+        np.testing.assert_array_equal(info["u"], info2["u"])
+        assert (term, trunc) == (term2, trunc2)
+        assert r2 == pytest.approx(r - info["reward_ctrl"] - 0.5 * np.sum(np.square(a, dtype=np.float64)), abs=1e-6)
+        refund.append(r2 - r)
+        if term:
+            break
+    assert len(refund) > 20 and min(refund[:20]) > 0.1  # std 0.5 on 8 actuators: about 0.9 a step
 
 
 def test_constructor_seed_decides_without_a_reset_seed():

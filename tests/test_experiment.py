@@ -49,11 +49,13 @@ def test_confounder_from_args_trains_on_the_training_flags_and_evaluates_on_the_
     # every training field off its default reaches both, in its own place; a memory kind is evaluated as trained
     every = dataclasses.replace(experiment.RunArgs(), confounder="ma", confounder_mean=0.1, confounder_std=0.3,
                                 confounder_rho=0.6, confounder_clip=False, confounder_horizon=7,
-                                confounder_ma_average=True, confounder_shared=True, confounder_prob=0.25)
+                                confounder_ma_average=True, confounder_shared=True, confounder_prob=0.25,
+                                confounder_ctrl_cost="nominal")
     trained = experiment.Confounder("ma", 0.1, 0.3, 0.6, clip=False, horizon=7, ma_average=True, shared=True,
-                                    prob=0.25)
+                                    prob=0.25, ctrl_cost="nominal")
     assert experiment.confounder_from_args(every) == trained
-    assert experiment.confounder_from_args(every, evaluation=True) == trained
+    # but the evaluation scores the env's own reward, its control cost on the executed action
+    assert experiment.confounder_from_args(every, evaluation=True) == dataclasses.replace(trained, ctrl_cost="executed")
 
 
 def test_progress_time_left_follows_the_recent_speed(monkeypatch):
@@ -224,6 +226,8 @@ SHARED_REFUSALS = [
                                    "(NameNotFound: "),
     (["--confounder", "ar1", "--confounder-rho", "1.5"], "--confounder: "),
     (["--eval-confounder", "ar1", "--eval-confounder-rho", "1.5"], "--eval-confounder: "),
+    (["--confounder-ctrl-cost", "nominal"], "--confounder: ctrl_cost 'nominal' needs an env with a control_cost"),
+    (["--confounder-ctrl-cost", "both"], "--confounder: confounder ctrl_cost must be one of executed, nominal"),
     (["--capture-video"], '--capture-video needs moviepy: pip install -e ".[video]"'),
 ]
 # values at the edges of what check_args allows, each accepted
