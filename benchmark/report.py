@@ -425,13 +425,39 @@ def _std(cell):
     return std
 
 
-def cost_row(c, method, cell, clean_sac, n="clean"):
+def pair_row(first, second, cell, ref, n, above, below):
+    """A row comparing two cells, evaluation n: cell's mean return less ref's, with the Welch interval of ``did`` at
+    weight 0 (the first gap alone) and the verdict (``above`` / ``below``)."""
+    d, lo, hi, mde = did(ref[n]["scores"], cell[n]["scores"], ref[n]["scores"], cell[n]["scores"], 0.0)
+    return (f"| {first} | {second} | {len(cell['seeds'])}/{len(ref['seeds'])} | {cell[n]['mean']:.2f} "
+            f"| {ref[n]['mean']:.2f} | {contrast_cells(d, lo, hi, mde, above, below)} |")
+
+
+def cost_row(c, method, cell, clean_sac):
     """What training under confounder c costs a method, evaluated without noise: its mean return less that of SAC
-    trained without noise, with the Welch interval of ``did`` at weight 0 (the first gap alone)."""
-    d, lo, hi, mde = did(clean_sac[n]["scores"], cell[n]["scores"], clean_sac[n]["scores"], cell[n]["scores"], 0.0)
-    return (f"| {c} | {method} | {len(cell['seeds'])}/{len(clean_sac['seeds'])} | {cell[n]['mean']:.2f} "
-            f"| {clean_sac[n]['mean']:.2f} | "
-            f"{contrast_cells(d, lo, hi, mde, 'above SAC without noise', 'below SAC without noise')} |")
+    trained without noise."""
+    return pair_row(c, method, cell, clean_sac, "clean", "above SAC without noise", "below SAC without noise")
+
+
+def refund_rows(get):
+    """What the noise's own control cost does (cells iidrefund_*, the cost charged on the nominal action, against
+    iid_*, the env's own reward), per evaluation: each of SAC and the oracle refunded less the same on the env's
+    cost, and the oracle's lead over SAC refunded less its lead on the env's cost (``did`` over the four cells)."""
+    rows = []
+    for n in ("clean", "confounded"):
+        for m in ("sac", "oracle"):
+            if get(f"iid_{m}") and get(f"iidrefund_{m}"):
+                rows.append(pair_row(m, n, get(f"iidrefund_{m}"), get(f"iid_{m}"), n, "the refund raises it",
+                                     "the refund lowers it"))
+        sac, oracle, sac_iid, oracle_iid = (get(label) for label in ("iidrefund_sac", "iidrefund_oracle", "iid_sac",
+                                                                      "iid_oracle"))
+        if sac and oracle and sac_iid and oracle_iid:
+            d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], sac_iid[n]["scores"], oracle_iid[n]["scores"])
+            seeds = "/".join(str(len(c["seeds"])) for c in (sac, oracle, sac_iid, oracle_iid))
+            rows.append(f"| oracle - SAC | {n} | {seeds} | {oracle[n]['mean'] - sac[n]['mean']:+.2f} | "
+                        f"{oracle_iid[n]['mean'] - sac_iid[n]['mean']:+.2f} | "
+                        f"{contrast_cells(d, lo, hi, mde, 'the refund widens the lead', 'the refund narrows the lead')} |")
+    return rows
 
 
 COST_HOW = ("Each the mean over seeds of its runs' mean clean evaluation return: a method trained under the noise "
@@ -439,6 +465,15 @@ COST_HOW = ("Each the mean over seeds of its runs' mean clean evaluation return:
             "detectable: the smallest difference these seeds would detect (5% test, 80% power).")
 COST_COLUMNS = ["trained under", "method", "seeds (method/without noise)", "clean", "SAC without noise, clean",
                 "difference [95% CI]", "detectable", ""]
+
+REFUND_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every evaluation on the env's own reward: "
+              "trained under iid noise (std 0.5) with the control cost charged on the nominal action "
+              "(--confounder-ctrl-cost nominal: the noise's own cost refunded; cells iidrefund_*) against the same "
+              "trained on the env's own cost (iid_*); the oracle's lead is the oracle minus SAC under each. 95% Welch t "
+              "interval (over the two cells, or the four for the lead); detectable: the smallest difference these "
+              "seeds would detect (5% test, 80% power).")
+REFUND_COLUMNS = ["method", "evaluation", "seeds (refunded/env's cost)", "refunded", "env's cost",
+                  "difference [95% CI]", "detectable", ""]
 
 
 SCALED_HOW = ("gap = oracle minus SAC, each the mean over seeds of its runs' mean clean evaluation return, under iid "
@@ -500,6 +535,9 @@ def map_markdown(table_cells, reps=REPS):
         if costs:
             lines += section(f"{e}: what training under each noise costs, against SAC trained without it", COST_HOW,
                              COST_COLUMNS, costs)
+        if refunds := refund_rows(get):
+            lines += section(f"{e}: what the noise's own control cost does, against the same cells with it refunded",
+                             REFUND_HOW, REFUND_COLUMNS, refunds)
         if rows:
             lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
                              "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "
@@ -610,7 +648,7 @@ PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_m
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
-SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iid|ar1|episodic|none)_(.+)$")
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iid|ar1|episodic|none)_(.+)$")
 
 
 def split_label(label):

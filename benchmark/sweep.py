@@ -110,20 +110,26 @@ def equal_hp_cells():
 
 MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1", "--confounder-rho", "0.95"],
                    "episodic": ["--confounder", "episodic"], "iidinnov": ["--confounder", "iid"],
-                   "none": ["--confounder", "none"]}
+                   "none": ["--confounder", "none"],
+                   "iidrefund": ["--confounder", "iid", "--confounder-ctrl-cost", "nominal"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
 # none: SAC trained without noise, the reference for what training under each noise costs (its evaluation under
 # noise is the appendix protocol's iid at std 0.5); its oracle would be SAC itself
-MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",)}  # a confounder with only some of the methods
+# iidrefund: iid noise with the env's control cost charged on the nominal action (the noise's own cost refunded),
+# SAC and the oracle, on Ant-v4 only: there the noise alone costs 0.9 a step against a healthy reward of 1
+# (docs/results.md, Ant); Reacher has no control_cost to move, Hopper's and Walker2d's weights are 1e-3
+MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle")}  # only some methods
+MAP_ENVS = {"iidrefund": ("Ant-v4",)}  # a confounder on some envs only; every other one on each of --env-ids
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 
 def mujoco_map_cells():
     """The map of issue 25: the effect of confounding is the oracle-minus-SAC gap under a confounder with memory
     minus the same gap under iid noise of the same std (report.py's difference-in-differences). The env of each cell
-    is None: the sweep runs it on each of --env-ids, with MAP_BUDGETS' budget."""
+    is None or the tuple of MAP_ENVS: the sweep runs it on each of --env-ids (those in the tuple), with MAP_BUDGETS'
+    budget."""
     def same(c):
         return ["--hidden-dim", "256", "--policy-lr", "3e-4", "--q-lr", "1e-3", "--confounder-std",
                 str(MAP_STDS.get(c, 0.5)), "--eval-episodes", "20", "--eval-frequency", "5000"]
@@ -135,7 +141,7 @@ def mujoco_map_cells():
                "sac_h1_model_reset": ("sac", ["--history", "1", "--model-loss", "1", "--history-pad", "reset"]),
                "dosac": ("dosac", []),  # paper mode at SAC's width and learning rates (same)
                "dosac_own": ("dosac", ["--hidden-dim", "512", "--policy-lr", "1e-3", "--q-lr", "1e-3"])}
-    return {f"{c}_{m}": (None, algo, [*same(c), *MAP_CONFOUNDERS[c], *flags])
+    return {f"{c}_{m}": (MAP_ENVS.get(c), algo, [*same(c), *MAP_CONFOUNDERS[c], *flags])
             for c in MAP_CONFOUNDERS for m, (algo, flags) in methods.items() if m in MAP_ONLY.get(c, methods)}
 
 
@@ -195,8 +201,10 @@ def plan(args):
     runs = []
     if args.experiment in CELLS:  # seed-major: a sweep stopped early has whole seeds of every cell
         cells = [(label, cell) for label, cell in CELLS[args.experiment]().items() if not args.cells or label in args.cells]
-        # a cell without an env runs on each of --env-ids (mujoco-map), at its env's budget
-        cells = [(label, (e, *rest)) for label, (env_id, *rest) in cells for e in ([env_id] if env_id else args.env_ids)]
+        # a cell without an env runs on each of --env-ids (mujoco-map), one with a tuple on those of them in it, at
+        # its env's budget
+        cells = [(label, (e, *rest)) for label, (env_id, *rest) in cells
+                 for e in ([env_id] if isinstance(env_id, str) else [e for e in args.env_ids if e in (env_id or [e])])]
         for seed in args.seeds:
             for label, (env_id, algo, flags, *own_budget) in cells:  # a cell may carry its own budget
                 run_name = f"{args.name}/{env_id}__{label}__{seed}"

@@ -483,8 +483,8 @@ def test_parity_table_pairs_seeds_and_bounds_the_difference():
 def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
     (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, SAC
-    and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), and SAC
-    alone trained without noise."""
+    and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), SAC
+    alone trained without noise, and SAC and the oracle with the noise's control cost refunded on Ant-v4 only."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert lines[0] == "mujoco-map: 33 runs, 0 already done, 33 to run"
     clean = [line for line in lines[1:] if "--confounder none" in line]
@@ -506,6 +506,19 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert two[0] == "mujoco-map: 2 runs, 0 already done, 2 to run"
     assert "--env-id HalfCheetah-v4" in two[2] and "--total-timesteps 100000" in two[2]
     assert "runs/mujoco-map/logs/HalfCheetah-v4__iid_sac__1.log" in two[2]
+    refund = sweep("--experiment", "mujoco-map", "--env-ids", "Reacher-v4", "Ant-v4", "--cells", "iidrefund_sac",
+                   "iidrefund_oracle", "iid_sac", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert refund[0] == "mujoco-map: 4 runs, 0 already done, 4 to run"  # iid_sac on both, the refund on Ant only
+    refunded = [line for line in refund[1:] if "--exp-name iidrefund_" in line]
+    assert len(refunded) == 2 and all("--env-id Ant-v4" in line for line in refunded)
+    assert all("--confounder iid --confounder-ctrl-cost nominal" in line for line in refunded)
+    assert "--critic-action executed" in next(line for line in refunded if "iidrefund_oracle" in line)
+    assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
+    ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
+                cwd=tmp_path).stdout.splitlines()
+    assert ant[0] == "mujoco-map: 35 runs, 0 already done, 35 to run"  # Reacher's 33 and the two refunded cells
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
+        == ["iidrefund_oracle", "iidrefund_sac"]
 
 
 def test_every_map_method_has_a_figure_name_and_a_colour():
@@ -587,6 +600,45 @@ def test_noise_cost_rows_compare_each_cell_with_sac_trained_without_noise():
                 if line.startswith("| iid | sac |")).endswith("| above SAC without noise |")
     del cells[("none_sac", "Ant-v4")]
     assert not any("trained without it" in line for line in report_py.map_markdown(cells, reps=50))
+
+
+def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
+    """Test that the map's refund section gives each of SAC and the oracle trained with the noise's control cost
+    refunded less the same trained on the env's own cost, per evaluation, with Welch's two-sample interval and a
+    verdict on each side, the oracle's lead refunded less its lead on the env's cost with the interval of ``did``, and
+    no section without the refunded cells."""
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    sac, oracle = rng.normal(1.0, 1.0, 5), rng.normal(6.0, 1.0, 3)
+    refund_sac, refund_oracle = rng.normal(7.0, 1.0, 4), rng.normal(6.5, 1.0, 3)
+    cells = {("iid_sac", "Ant-v4"): map_cell(sac), ("iid_oracle", "Ant-v4"): map_cell(oracle),
+             ("iidrefund_sac", "Ant-v4"): map_cell(refund_sac), ("iidrefund_oracle", "Ant-v4"): map_cell(refund_oracle)}
+    lines = report_py.map_markdown(cells, reps=50)
+
+    def row(first, n="clean"):
+        return next(line for line in lines if line.startswith(f"| {first} | {n} |"))
+
+    for m, x, ref, verdict in (("sac", refund_sac, sac, "the refund raises it"),
+                               ("oracle", refund_oracle, oracle, "not resolved")):
+        ci = stats.ttest_ind(x, ref, equal_var=False).confidence_interval()
+        d = x.mean() - ref.mean()
+        assert f"| {len(x)}/{len(ref)} | {x.mean():.2f} | {ref.mean():.2f} | {d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] |" \
+            in row(m)
+        assert row(m).endswith(f"| {verdict} |") and row(m, "confounded").endswith(f"| {verdict} |")
+    d, lo, hi, mde = report_py.did(refund_sac, refund_oracle, sac, oracle)
+    lead, lead_iid = refund_oracle.mean() - refund_sac.mean(), oracle.mean() - sac.mean()
+    assert d == pytest.approx(lead - lead_iid) and lo < d < hi < 0
+    assert row("oracle - SAC") == (f"| oracle - SAC | clean | 4/3/5/3 | {lead:+.2f} | {lead_iid:+.2f} | {d:+.2f} "
+                                   f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | the refund narrows the lead |")
+    lower = {**cells, ("iidrefund_oracle", "Ant-v4"): map_cell(oracle - 5.0 + rng.normal(0, 0.1, 3))}
+    assert next(line for line in report_py.map_markdown(lower, reps=50)
+                if line.startswith("| oracle | clean |")).endswith("| the refund lowers it |")
+    del cells[("iidrefund_sac", "Ant-v4")]
+    lines = report_py.map_markdown(cells, reps=50)
+    assert not any(line.startswith(("| sac | clean |", "| oracle - SAC |")) for line in lines)
+    del cells[("iidrefund_oracle", "Ant-v4")]
+    assert not any("refunded" in line for line in report_py.map_markdown(cells, reps=50))
 
 
 def test_difference_in_differences_and_its_table(tmp_path):
