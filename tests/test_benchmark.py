@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import slurm_cluster
+from benchmark import noise_cost as noise_cost_py
 from benchmark import report as report_py
 from benchmark import speed as speed_py
 from conftest import ROOT, run_script
@@ -703,3 +704,27 @@ def test_difference_in_differences_and_its_table(tmp_path):
     report_py.map_plot({**cells, ("episodic_sac", "Hopper-v4"): map_cell(sac_m)}, tmp_path / "two")
     two_envs = plt.imread(tmp_path / "two" / "map_returns.png").shape
     assert two_envs[0] > 1.8 * one_env[0] and two_envs[1] == one_env[1]
+
+
+def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise():
+    """Test that benchmark/noise_cost.py charges the env's control cost on what the zero action executes: nothing
+    without noise (Ant-v4 stands for 1000 steps, a healthy reward of 1 a step); under iid noise of std 0.1 Ant's
+    0.5 |u|^2 on 8 actuators, 4 std^2 = 0.04 a step (clipping is negligible there); at std 0.5, where clipping at 1
+    bites, 4 E[min(u^2, 1)] = 0.92; no healthy reward where the task pays none (HalfCheetah-v4); and that an env
+    without a control cost or an unknown id is one error line, its last, and a non-zero exit."""
+    import confounding
+
+    clean = noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("none"), episodes=1)
+    assert clean["cost_per_step"] == 0.0 and clean["healthy_per_step"] == 1.0 and clean["length"] == 1000
+    small = noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("iid", std=0.1), episodes=1)
+    assert small["cost_per_step"] == pytest.approx(0.04, abs=0.002)  # about 3 standard errors over 8000 draws
+    big = noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("iid", std=0.5), episodes=5)
+    assert big["cost_per_step"] == pytest.approx(0.9205, abs=0.04) and big["length"] < 1000
+    cheetah = noise_cost_py.noise_cost("HalfCheetah-v4", confounding.Confounder("iid", std=0.1), episodes=1)
+    assert np.isnan(cheetah["healthy_per_step"]) and cheetah["cost_per_step"] == pytest.approx(0.006, abs=0.001)
+    for env_id in ("Reacher-v4", "Foo-v0"):
+        out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--env-id", env_id,
+                              "--stds", "0.5", "--episodes", "1"], capture_output=True, text=True, timeout=120)
+        lines = [line for line in out.stderr.splitlines() if line.strip()]  # gymnasium warns of v4 ids first
+        assert out.returncode != 0 and "Traceback" not in out.stderr, (env_id, lines)
+        assert [line for line in lines if line.startswith("noise_cost.py: ")] == lines[-1:], (env_id, lines)

@@ -1,0 +1,81 @@
+"""What an action noise costs by itself on a MuJoCo task, before any learning: the zero action sent under the
+confounder, the env's control cost of what is executed, clip(0 + u), per step, beside the healthy reward per step
+where the task pays one, the episode length and the return. It is the part of the reward the noise takes whatever
+the agent does, and what --confounder-ctrl-cost nominal refunds (docs/confounders.md).
+
+    python benchmark/noise_cost.py --env-id Ant-v4 --stds 0 0.1 0.2 0.3 0.5 1.0
+    python benchmark/noise_cost.py --env-id Ant-v4 --confounder ar1 --rho 0.95 --stds 0.5
+
+Episode i is reset with seed --seed + i (the confounder's stream too). Only envs with a control_cost(action) method
+(MuJoCo locomotion: Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer) can be measured.
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import confounding  # noqa: E402
+
+
+def noise_cost(env_id, confounder, episodes=5, seed=1000) -> dict:
+    """Means over episodes of the zero action's control cost per step, healthy reward per step (nan where the task
+    pays none), episode length and return, under ``confounder``."""
+    env = confounding.make(env_id, confounder, seed=seed)
+    base = env.unwrapped
+    if not callable(getattr(base, "control_cost", None)):
+        raise ValueError(f"{env_id} has no control_cost(action) method to measure")
+    zero = np.zeros(env.action_space.shape, env.action_space.dtype)
+    totals = []
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        cost = healthy = ret = steps = 0.0
+        done = False
+        while not done:
+            _, reward, terminated, truncated, info = env.step(zero)
+            executed = np.asarray(info.get("executed_action", zero), dtype=env.action_space.dtype)
+            cost += base.control_cost(executed)
+            healthy += getattr(base, "healthy_reward", np.nan)
+            ret += reward
+            steps += 1
+            done = terminated or truncated
+        totals.append((cost / steps, healthy / steps, steps, ret))
+    env.close()
+    cost, healthy, length, ret = np.mean(totals, axis=0)
+    return {"cost_per_step": float(cost), "healthy_per_step": float(healthy), "length": float(length),
+            "return": float(ret)}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-id", default="Ant-v4")
+    p.add_argument("--confounder", default="iid", choices=["iid", "ar1", "episodic"])
+    p.add_argument("--rho", type=float, default=0.95, help="the AR(1) confounder's rho")
+    p.add_argument("--stds", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.3, 0.5, 1.0],
+                   help="the confounder's std, one row each (0: no noise)")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--seed", type=int, default=1000)
+    args = p.parse_args()
+    if args.episodes < 1:
+        sys.exit("noise_cost.py: --episodes must be >= 1")
+    rows = []
+    try:
+        for std in args.stds:
+            kind = args.confounder if std > 0 else "none"
+            confounder = confounding.Confounder(kind, std=std, rho=args.rho if kind == "ar1" else 0.0)
+            rows.append((std, noise_cost(args.env_id, confounder, args.episodes, args.seed)))
+    except (gym.error.Error, ValueError) as e:  # an unknown env id, a non-Box space, no control cost, a bad std
+        sys.exit(f"noise_cost.py: {e}")
+    name = f"ar1 rho {args.rho}" if args.confounder == "ar1" else args.confounder
+    print(f"{args.env_id}, the zero action under {name} noise, {args.episodes} episodes (reset seeds {args.seed}-"
+          f"{args.seed + args.episodes - 1})\n")
+    print("| std | control cost per step | healthy reward per step | episode length | return |\n|---|---|---|---|---|")
+    for std, r in rows:
+        print(f"| {std:g} | {r['cost_per_step']:.3f} | {r['healthy_per_step']:.3f} | {r['length']:.0f} | "
+              f"{r['return']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
