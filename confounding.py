@@ -121,8 +121,9 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The sum is clipped to the action bounds unless ``clip=False``. ``info["u"]`` and ``info["executed_action"]``
     report what was added and what was sent. With ``ctrl_cost="nominal"`` the reward is the env's own with its
     control cost moved from the executed action to the nominal one, ``r + c(a~_t) - c(a_t)`` for the env's
-    ``control_cost`` c (MuJoCo locomotion tasks have one): the noise no longer pays for itself. Randomness comes from the wrapper's own generator, seeded by ``seed``
-    and reseeded by ``reset(seed=...)``, independent of the environment's.
+    ``control_cost`` c (MuJoCo locomotion tasks have one): the noise no longer pays for itself. Randomness comes
+    from the wrapper's own generator, seeded by ``seed`` and reseeded by ``reset(seed=...)``, independent of the
+    environment's.
 
     Example:
         >>> import gymnasium as gym
