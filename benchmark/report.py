@@ -456,7 +456,7 @@ def refund_rows(get):
             seeds = "/".join(str(len(c["seeds"])) for c in (sac, oracle, sac_iid, oracle_iid))
             rows.append(f"| oracle - SAC | {n} | {seeds} | {oracle[n]['mean'] - sac[n]['mean']:+.2f} | "
                         f"{oracle_iid[n]['mean'] - sac_iid[n]['mean']:+.2f} | "
-                        f"{contrast_cells(d, lo, hi, mde, 'the refund widens the lead', 'the refund narrows the lead')} |")
+                        f"{contrast_cells(d, lo, hi, mde, 'the refund raises the lead', 'the refund lowers the lead')} |")
     return rows
 
 
@@ -530,7 +530,7 @@ def map_markdown(table_cells, reps=REPS):
                              "residual-share account", SCALED_HOW, SCALED_COLUMNS,
                              [scaled_row(sac_iid, oracle_iid, small, small_oracle)])
         clean_sac = get("none_sac")
-        costs = [cost_row(c, m, get(f"{c}_{m}"), clean_sac) for c in ("iid", *MEMORY_CONFOUNDERS)
+        costs = [cost_row(c, m, get(f"{c}_{m}"), clean_sac) for c in ("iid", "iidrefund", *MEMORY_CONFOUNDERS)
                  for m in ("sac", "oracle") if clean_sac and get(f"{c}_{m}")]
         if costs:
             lines += section(f"{e}: what training under each noise costs, against SAC trained without it", COST_HOW,

@@ -575,22 +575,25 @@ def test_residual_share_row_scales_the_iid_gap_by_the_variance_ratio():
 
 
 def test_noise_cost_rows_compare_each_cell_with_sac_trained_without_noise():
-    """Test that the map's cost section gives each of SAC and the oracle trained under a noise, evaluated clean,
-    less SAC trained without noise, with Welch's two-sample interval, a verdict on each side, no interval for a
-    one-seed cell, and no section without the noise-free cell."""
+    """Test that the map's cost section gives each of SAC and the oracle trained under a noise (the refunded one too),
+    evaluated clean, less SAC trained without noise, with Welch's two-sample interval, a verdict on each side, no
+    interval for a one-seed cell, and no section without the noise-free cell."""
     from scipy import stats
 
     rng = np.random.default_rng(2)
     clean, iid_sac, ar1_oracle = rng.normal(10.0, 1.0, 5), rng.normal(4.0, 1.0, 4), rng.normal(10.5, 1.0, 3)
+    refund = rng.normal(9.5, 1.0, 4)  # trained with the noise's control cost refunded
     cells = {("none_sac", "Ant-v4"): map_cell(clean), ("iid_sac", "Ant-v4"): map_cell(iid_sac),
-             ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("episodic_sac", "Ant-v4"): map_cell([3.0])}
+             ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("episodic_sac", "Ant-v4"): map_cell([3.0]),
+             ("iidrefund_sac", "Ant-v4"): map_cell(refund)}
     lines = report_py.map_markdown(cells, reps=50)
 
     def row(c, m):
         return next(line for line in lines if line.startswith(f"| {c} | {m} |"))
 
     for (c, m), x, verdict in ((("iid", "sac"), iid_sac, "below SAC without noise"),
-                               (("ar1", "oracle"), ar1_oracle, "not resolved")):
+                               (("ar1", "oracle"), ar1_oracle, "not resolved"),
+                               (("iidrefund", "sac"), refund, "not resolved")):
         ci = stats.ttest_ind(x, clean, equal_var=False).confidence_interval()
         d = x.mean() - clean.mean()
         assert f"| {len(x)}/5 | {x.mean():.2f} | {clean.mean():.2f} | {d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] |" in row(c, m)
@@ -631,7 +634,7 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
     lead, lead_iid = refund_oracle.mean() - refund_sac.mean(), oracle.mean() - sac.mean()
     assert d == pytest.approx(lead - lead_iid) and lo < d < hi < 0
     assert row("oracle - SAC") == (f"| oracle - SAC | clean | 4/3/5/3 | {lead:+.2f} | {lead_iid:+.2f} | {d:+.2f} "
-                                   f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | the refund narrows the lead |")
+                                   f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | the refund lowers the lead |")
     lower = {**cells, ("iidrefund_oracle", "Ant-v4"): map_cell(oracle - 5.0 + rng.normal(0, 0.1, 3))}
     assert next(line for line in report_py.map_markdown(lower, reps=50)
                 if line.startswith("| oracle | clean |")).endswith("| the refund lowers it |")
