@@ -590,7 +590,8 @@ def markdown(table_cells, folder, commands=(), baselines=("sac",), reps=REPS):
     lines += ["## Seeds and budget of each cell", "", "| method | env | seeds | steps | trained with |",
               "|---|---|---|---|---|"]
     for (m, e), c in table_cells.items():
-        trained = "; ".join(_describe(json.loads(t)) for t in c["train_confounder"])
+        # runs from before a confounder field existed describe as its default: one entry, not two
+        trained = "; ".join(dict.fromkeys(_describe(json.loads(t)) for t in c["train_confounder"]))
         seeds = " ".join(map(str, c["seeds"]))
         for path in sorted(set(c.get("scores_from", {}).values())):
             named = " ".join(k for k, v in c["scores_from"].items() if v == path)
@@ -606,6 +607,8 @@ def _describe(confounder):
     if kind == "replace":
         return f"replace alpha={confounder['prob']}"
     extra = {"ar1": f" rho={confounder['rho']}", "ma": f" H={confounder['horizon']}"}.get(kind, "")
+    if confounder.get("ctrl_cost", "executed") != "executed":  # --confounder-ctrl-cost
+        extra += f" ctrl_cost={confounder['ctrl_cost']}"
     return f"{kind} mean={confounder['mean']} std={confounder['std']}{extra}"
 
 

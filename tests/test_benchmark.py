@@ -638,6 +638,20 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
     lower = {**cells, ("iidrefund_oracle", "Ant-v4"): map_cell(oracle - 5.0 + rng.normal(0, 0.1, 3))}
     assert next(line for line in report_py.map_markdown(lower, reps=50)
                 if line.startswith("| oracle | clean |")).endswith("| the refund lowers it |")
+    # the seeds table says how the refunded runs were trained, and runs from before the field existed as one entry
+    import dataclasses
+
+    import confounding
+
+    now = dataclasses.asdict(confounding.Confounder("iid", std=0.5))
+    before = {k: v for k, v in now.items() if k != "ctrl_cost"}
+    assert report_py._describe({**now, "ctrl_cost": "nominal"}) == "iid mean=0.0 std=0.5 ctrl_cost=nominal"
+    both = [json.dumps(before), json.dumps(now)]
+    cell = {**map_cell(sac), "steps": [100000], "train_confounder": both}
+    for n in ("clean", "confounded"):
+        cell[n] = {**cell[n], "iqm": 1.0, "iqm_ci": [0.0, 2.0]}
+    seeds_table = report_py.markdown({("iid_sac", "Ant-v4"): cell}, "runs/x", reps=50)
+    assert "| 100k | iid mean=0.0 std=0.5 |" in seeds_table
     del cells[("iidrefund_sac", "Ant-v4")]
     lines = report_py.map_markdown(cells, reps=50)
     assert not any(line.startswith(("| sac | clean |", "| oracle - SAC |")) for line in lines)
