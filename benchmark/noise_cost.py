@@ -1,10 +1,13 @@
 """What an action noise costs by itself on a MuJoCo task, before any learning: the zero action sent under the
 confounder, the env's control cost of what is executed, clip(0 + u), per step, beside the healthy reward per step
 where the task pays one, the episode length and the return. It is the part of the reward the noise takes whatever
-the agent does, and what --confounder-ctrl-cost nominal refunds (docs/confounders.md).
+the agent does, and what --confounder-ctrl-cost nominal refunds (docs/confounders.md). With --run, the same for a
+trained policy (sac_continuous_action.py's actor saved by --save-model, deterministic) instead of the zero action,
+over the run's own evaluation episodes (seeds, count), so that its clean return repeats the run's summary.
 
     python benchmark/noise_cost.py --env-id Ant-v4 --stds 0 0.1 0.2 0.3 0.5 1.0
     python benchmark/noise_cost.py --env-id Ant-v4 --confounder ar1 --rho 0.95 --stds 0.5
+    python benchmark/noise_cost.py --run runs/RUN_NAME --stds 0 0.5
 
 Episode i is reset with seed --seed + i (the confounder's stream too). Only envs with a control_cost(action) method
 (MuJoCo locomotion: Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer) can be measured.
@@ -17,25 +20,31 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import confounding  # noqa: E402
+import experiment  # noqa: E402
+from lq_history_gains import load_policy  # noqa: E402  (a saved sac_continuous_action.py actor, on any env)
 
 
-def noise_cost(env_id, confounder, episodes=5, seed=1000) -> dict:
-    """Means over episodes of the zero action's control cost per step, healthy reward per step (nan where the task
-    pays none), episode length and return, under ``confounder``."""
+def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
+    """Means over episodes of the control cost per step of what is executed, the healthy reward per step (nan where
+    the task pays none), the episode length and the return, under ``confounder``, for ``policy`` (a batch of
+    observations to a batch of actions, clipped to the box as the evaluation does) or the zero action."""
     env = confounding.make(env_id, confounder, seed=seed)
     base = env.unwrapped
     if not callable(getattr(base, "control_cost", None)):
         raise ValueError(f"{env_id} has no control_cost(action) method to measure")
     zero = np.zeros(env.action_space.shape, env.action_space.dtype)
+    low, high = env.action_space.low, env.action_space.high
     totals = []
     for i in range(episodes):
-        env.reset(seed=seed + i)
+        obs, _ = env.reset(seed=seed + i)
         cost = healthy = ret = steps = 0.0
         done = False
         while not done:
-            _, reward, terminated, truncated, info = env.step(zero)
-            executed = np.asarray(info.get("executed_action", zero), dtype=env.action_space.dtype)
+            action = zero if policy is None else np.clip(policy(obs[None])[0], low, high).astype(zero.dtype)
+            obs, reward, terminated, truncated, info = env.step(action)
+            executed = np.asarray(info.get("executed_action", action), dtype=env.action_space.dtype)
             cost += base.control_cost(executed)
             healthy += getattr(base, "healthy_reward", np.nan)
             ret += reward
@@ -57,19 +66,28 @@ def main():
                    help="the confounder's std, one row each (0: no noise)")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--run", type=Path, help="a run folder with summary.json and a --save-model file: its policy, "
+                                            "env and evaluation episodes instead of the zero action's")
     args = p.parse_args()
     if args.episodes < 1:
         sys.exit("noise_cost.py: --episodes must be >= 1")
-    rows = []
+    rows, policy, what = [], None, "the zero action"
     try:
+        if args.run:
+            policy, summary = load_policy(args.run)
+            if summary["args"].get("history", 0):
+                raise ValueError(f"{args.run} was trained with --history: not measured here")
+            args.env_id, args.episodes = summary["args"]["env_id"], summary["args"]["eval_episodes"]
+            args.seed = summary["args"]["seed"] + experiment.EVAL_SEED_OFFSET
+            what = f"the policy of {args.run} (its clean evaluation: {summary['eval']['clean']['mean']:.1f})"
         for std in args.stds:
             kind = args.confounder if std > 0 else "none"
             confounder = confounding.Confounder(kind, std=std, rho=args.rho if kind == "ar1" else 0.0)
-            rows.append((std, noise_cost(args.env_id, confounder, args.episodes, args.seed)))
-    except (gym.error.Error, ValueError) as e:  # an unknown env id, a non-Box space, no control cost, a bad std
+            rows.append((std, noise_cost(args.env_id, confounder, args.episodes, args.seed, policy)))
+    except (gym.error.Error, ValueError, OSError, KeyError) as e:  # a bad env id or run; no control cost; a bad std
         sys.exit(f"noise_cost.py: {e}")
     name = f"ar1 rho {args.rho}" if args.confounder == "ar1" else args.confounder
-    print(f"{args.env_id}, the zero action under {name} noise, {args.episodes} episodes (reset seeds {args.seed}-"
+    print(f"{args.env_id}, {what} under {name} noise, {args.episodes} episodes (reset seeds {args.seed}-"
           f"{args.seed + args.episodes - 1})\n")
     print("| std | control cost per step | healthy reward per step | episode length | return |\n|---|---|---|---|---|")
     for std, r in rows:

@@ -17,7 +17,7 @@ import slurm_cluster
 from benchmark import noise_cost as noise_cost_py
 from benchmark import report as report_py
 from benchmark import speed as speed_py
-from conftest import ROOT, run_script
+from conftest import ROOT, TINY_FLAGS, run_script
 
 SWEEP = ["--algos", "sac", "td3", "--env-ids", "Pendulum-v1", "--seeds", "1", "2", "--workers", "2"]
 TINY_RUN = ["--", "--total-timesteps", "500", "--learning-starts", "250", "--batch-size", "32", "--eval-frequency",
@@ -745,3 +745,36 @@ def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise
         lines = [line for line in out.stderr.splitlines() if line.strip()]  # gymnasium warns of v4 ids first
         assert out.returncode != 0 and "Traceback" not in out.stderr, (env_id, lines)
         assert [line for line in lines if line.startswith("noise_cost.py: ")] == lines[-1:], (env_id, lines)
+
+
+def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path):
+    """Test that benchmark/noise_cost.py --run measures a saved SAC actor (trained with the noise's control cost
+    refunded) over the run's own evaluation episodes: its clean return there is the run's clean evaluation, the
+    episodes and seeds the run's; the zero action's figures are not what it reports; and that a run trained with
+    --history is refused in one line."""
+    import confounding
+
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4",
+               "--confounder-std", "0.5", "--confounder-ctrl-cost", "nominal", "--eval-episodes", "2", "--save-model",
+               "--run-name", "agent", cwd=tmp_path)
+    run = tmp_path / "runs" / "agent"
+    policy, summary = noise_cost_py.load_policy(run)
+    clean = summary["eval"]["clean"]
+    assert summary["eval"]["train_confounder"]["ctrl_cost"] == "nominal"
+    assert summary["eval"]["confounder"]["ctrl_cost"] == "executed"  # the evaluation scores the env's own reward
+    seed = summary["args"]["seed"] + 10_000  # experiment.EVAL_SEED_OFFSET
+    ours = noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("none"), 2, seed, policy)
+    assert ours["return"] == pytest.approx(clean["mean"], abs=1e-6) and ours["length"] == np.mean(clean["lengths"])
+    assert ours["cost_per_step"] > 0.0  # the policy's own actions, not the zero action's nothing
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--run", str(run), "--stds", "0"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"(its clean evaluation: {clean['mean']:.1f}) under iid noise, 2 episodes (reset seeds {seed}-{seed + 1})" \
+        in out.stdout
+    assert f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['length']:.0f} | {ours['return']:.1f} |" in out.stdout
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4", "--history",
+               "1", "--eval-episodes", "1", "--eval-confounder-stds", "--save-model", "--run-name", "memory",
+               cwd=tmp_path)
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--run",
+                          str(tmp_path / "runs" / "memory")], capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0 and out.stderr.strip().splitlines()[-1].startswith("noise_cost.py: ")
