@@ -443,14 +443,13 @@ def refund_rows(get):
     """What the noise's own control cost does (cells iidrefund_*, the cost charged on the nominal action, against
     iid_*, the env's own reward), per evaluation: each of SAC and the oracle refunded less the same on the env's
     cost, and the oracle's lead over SAC refunded less its lead on the env's cost (``did`` over the four cells)."""
+    sac, oracle, sac_iid, oracle_iid = (get(label) for label in ("iidrefund_sac", "iidrefund_oracle", "iid_sac",
+                                                                  "iid_oracle"))
     rows = []
     for n in ("clean", "confounded"):
-        for m in ("sac", "oracle"):
-            if get(f"iid_{m}") and get(f"iidrefund_{m}"):
-                rows.append(pair_row(m, n, get(f"iidrefund_{m}"), get(f"iid_{m}"), n, "the refund raises it",
-                                     "the refund lowers it"))
-        sac, oracle, sac_iid, oracle_iid = (get(label) for label in ("iidrefund_sac", "iidrefund_oracle", "iid_sac",
-                                                                      "iid_oracle"))
+        for m, refunded, own in (("sac", sac, sac_iid), ("oracle", oracle, oracle_iid)):
+            if refunded and own:
+                rows.append(pair_row(m, n, refunded, own, n, "the refund raises it", "the refund lowers it"))
         if sac and oracle and sac_iid and oracle_iid:
             d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], sac_iid[n]["scores"], oracle_iid[n]["scores"])
             seeds = "/".join(str(len(c["seeds"])) for c in (sac, oracle, sac_iid, oracle_iid))

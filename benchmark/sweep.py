@@ -204,7 +204,8 @@ def plan(args):
         # a cell without an env runs on each of --env-ids (mujoco-map), one with a tuple on those of them in it, at
         # its env's budget
         cells = [(label, (e, *rest)) for label, (env_id, *rest) in cells
-                 for e in ([env_id] if isinstance(env_id, str) else [e for e in args.env_ids if e in (env_id or [e])])]
+                 for e in ([env_id] if isinstance(env_id, str) else
+                           [x for x in args.env_ids if env_id is None or x in env_id])]
         for seed in args.seeds:
             for label, (env_id, algo, flags, *own_budget) in cells:  # a cell may carry its own budget
                 run_name = f"{args.name}/{env_id}__{label}__{seed}"
