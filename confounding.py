@@ -38,6 +38,7 @@ __all__ = [
     "ConfoundedLQEnv",
     "History",
     "make",
+    "mean_noise_cost",
     "executed_actions",
     "executed_bounds",
     "lq_stationary_cov",
@@ -52,10 +53,11 @@ KINDS = ("none", "iid", "ar1", "episodic", "ma", "replace")
 """Confounder kinds: ``none`` clean; ``iid`` the paper's; ``ar1``, ``episodic`` and ``ma`` carry memory (a backdoor
 path opens); ``replace`` is Tessler et al.'s action-robustness perturbation, a control, not a confounder."""
 
-CTRL_COSTS = ("executed", "nominal")
-"""Which action the env's control cost is charged on: ``executed`` (the env's own reward, on a + u) or ``nominal``
-(on a: the noise's own control cost refunded, a training-only device to tell what the noise costs from what it
-confounds; docs/confounders.md)."""
+CTRL_COSTS = ("executed", "nominal", "mean")
+"""Which action the env's control cost is charged on: ``executed`` (the env's own reward, on a + u), ``nominal``
+(on a: the noise's own control cost refunded), or ``mean`` (on a + u, with the noise's mean cost refunded as a
+constant a step, so the reward stays a function of the executed action): training-only devices to tell what the
+noise costs from what it confounds (docs/confounders.md)."""
 
 LQ_ID = "ConfoundedLQ-v0"
 
@@ -121,7 +123,10 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The sum is clipped to the action bounds unless ``clip=False``. ``info["u"]`` and ``info["executed_action"]``
     report what was added and what was sent. With ``ctrl_cost="nominal"`` the reward is the env's own with its
     control cost moved from the executed action to the nominal one, ``r + c(a~_t) - c(a_t)`` for the env's
-    ``control_cost`` c (MuJoCo locomotion tasks have one): the noise no longer pays for itself. Randomness comes
+    ``control_cost`` c (MuJoCo locomotion tasks have one): the noise no longer pays for itself. With
+    ``ctrl_cost="mean"`` it is ``r + refund``, the constant ``refund`` the noise's mean cost with the zero action
+    (``mean_noise_cost``): the same refund on average (exactly, unclipped, where c is quadratic: E c(a + u) - c(a)
+    is then c's weight times E|u|^2 for every a), but a function of what an executed-action critic sees. Randomness comes
     from the wrapper's own generator, seeded by ``seed`` and reseeded by ``reset(seed=...)``, independent of the
     environment's.
 
@@ -151,9 +156,11 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ):
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"ConfoundedAction needs a Box action space, got {type(env.action_space).__name__}")
-        if ctrl_cost == "nominal" and not callable(getattr(env.unwrapped, "control_cost", None)):
-            raise ValueError(f"ctrl_cost 'nominal' needs an env with a control_cost(action) method (MuJoCo locomotion: "
-                             f"Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer); {env.unwrapped} has none")
+        if ctrl_cost in ("nominal", "mean") and not callable(getattr(env.unwrapped, "control_cost", None)):
+            raise ValueError(f"ctrl_cost {ctrl_cost!r} needs an env with a control_cost(action) method (MuJoCo "
+                             f"locomotion: Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer); {env.unwrapped} has none")
+        if ctrl_cost == "mean" and kind == "replace":
+            raise ValueError("ctrl_cost 'mean' needs additive noise; replace is not (use nominal)")
         gym.utils.RecordConstructorArgs.__init__(self, kind=kind, mean=mean, std=std, rho=rho, clip=clip, seed=seed,
                                                  horizon=horizon, ma_average=ma_average, shared=shared, prob=prob,
                                                  ctrl_cost=ctrl_cost)
@@ -162,6 +169,7 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.rng = np.random.default_rng(seed)
         self.u = np.zeros(env.action_space.shape)
         self._history = np.zeros((horizon + 1, *env.action_space.shape))
+        self.refund = mean_noise_cost(env, self.confounder) if ctrl_cost == "mean" else 0.0
 
     def _draw(self, scale: float) -> np.ndarray:
         c = self.confounder
@@ -216,9 +224,30 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.confounder.ctrl_cost == "nominal":
             cost = self.env.unwrapped.control_cost
             reward = reward + cost(sent) - cost(action)
+        elif self.confounder.ctrl_cost == "mean":
+            reward = reward + self.refund
         info["u"] = self.u.copy()
         info["executed_action"] = executed.copy()
         return obs, reward, terminated, truncated, info
+
+
+def mean_noise_cost(env: gym.Env, confounder: Confounder, draws: int = 50_000) -> float:
+    """E c(u): the env's control cost c of the noise alone (the zero action, clipped to the bounds as the wrapper
+    clips), over ``draws`` draws of u from its stationary marginal, N(mean, marginal_std^2) a component (one scalar
+    for every component if shared), from a fixed generator: the same figure for every run.
+
+    Example (Ant-v4 charges 0.5 |a|^2; std 0.5 on 8 actuators, clipped at 1: 4 E min(u^2, 1) = 0.92):
+        >>> round(mean_noise_cost(gym.make("Ant-v4"), Confounder("iid", std=0.5)), 2)
+        0.92
+    """
+    space = env.action_space
+    rng = np.random.default_rng(0)
+    u = rng.normal(confounder.mean, confounder.marginal_std, size=(draws, 1) if confounder.shared else (draws, *space.shape))
+    u = np.broadcast_to(u, (draws, *space.shape))
+    if confounder.clip:
+        u = np.clip(u, space.low, space.high)
+    cost = env.unwrapped.control_cost
+    return float(np.mean([cost(x) for x in u.astype(space.dtype)]))
 
 
 HISTORY_PADS = ("zero", "reset")

@@ -439,23 +439,30 @@ def cost_row(c, method, cell, clean_sac):
     return pair_row(c, method, cell, clean_sac, "clean", "above SAC without noise", "below SAC without noise")
 
 
+REFUNDS = {"iidrefund": "nominal", "iidmean": "mean"}  # cell setting: its --confounder-ctrl-cost
+
+
 def refund_rows(get):
-    """What the noise's own control cost does (cells iidrefund_*, the cost charged on the nominal action, against
-    iid_*, the env's own reward), per evaluation: each of SAC and the oracle refunded less the same on the env's
-    cost, and the oracle's lead over SAC refunded less its lead on the env's cost (``did`` over the four cells)."""
-    sac, oracle, sac_iid, oracle_iid = (get(label) for label in ("iidrefund_sac", "iidrefund_oracle", "iid_sac",
-                                                                  "iid_oracle"))
+    """What the noise's own control cost does (cells iidrefund_*, the cost charged on the nominal action, and
+    iidmean_*, the noise's mean cost refunded as a constant, against iid_*, the env's own reward), per refund and
+    evaluation: each of SAC and the oracle refunded less the same on the env's cost, and the oracle's lead over SAC
+    refunded less its lead on the env's cost (``did`` over the four cells)."""
+    sac_iid, oracle_iid = get("iid_sac"), get("iid_oracle")
     rows = []
-    for n in ("clean", "confounded"):
-        for m, refunded, own in (("sac", sac, sac_iid), ("oracle", oracle, oracle_iid)):
-            if refunded and own:
-                rows.append(pair_row(m, n, refunded, own, n, "the refund raises it", "the refund lowers it"))
-        if sac and oracle and sac_iid and oracle_iid:
-            d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], sac_iid[n]["scores"], oracle_iid[n]["scores"])
-            seeds = "/".join(str(len(c["seeds"])) for c in (sac, oracle, sac_iid, oracle_iid))
-            rows.append(f"| oracle - SAC | {n} | {seeds} | {oracle[n]['mean'] - sac[n]['mean']:+.2f} | "
-                        f"{oracle_iid[n]['mean'] - sac_iid[n]['mean']:+.2f} | "
-                        f"{contrast_cells(d, lo, hi, mde, 'the refund raises the lead', 'the refund lowers the lead')} |")
+    for setting, refund in REFUNDS.items():
+        sac, oracle = get(f"{setting}_sac"), get(f"{setting}_oracle")
+        for n in ("clean", "confounded"):
+            for m, refunded, own in (("sac", sac, sac_iid), ("oracle", oracle, oracle_iid)):
+                if refunded and own:
+                    rows.append(f"| {refund} "
+                                + pair_row(m, n, refunded, own, n, "the refund raises it", "the refund lowers it"))
+            if sac and oracle and sac_iid and oracle_iid:
+                d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], sac_iid[n]["scores"],
+                                     oracle_iid[n]["scores"])
+                seeds = "/".join(str(len(c["seeds"])) for c in (sac, oracle, sac_iid, oracle_iid))
+                rows.append(f"| {refund} | oracle - SAC | {n} | {seeds} | {oracle[n]['mean'] - sac[n]['mean']:+.2f} | "
+                            f"{oracle_iid[n]['mean'] - sac_iid[n]['mean']:+.2f} | "
+                            f"{contrast_cells(d, lo, hi, mde, 'the refund raises the lead', 'the refund lowers the lead')} |")
     return rows
 
 
@@ -466,12 +473,13 @@ COST_COLUMNS = ["trained under", "method", "seeds (method/without noise)", "clea
                 "difference [95% CI]", "detectable", ""]
 
 REFUND_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every evaluation on the env's own reward: "
-              "trained under iid noise (std 0.5) with the control cost charged on the nominal action "
-              "(--confounder-ctrl-cost nominal: the noise's own cost refunded; cells iidrefund_*) against the same "
+              "trained under iid noise (std 0.5) with the noise's own control cost refunded, by charging the cost on "
+              "the nominal action (refund nominal: --confounder-ctrl-cost nominal, cells iidrefund_*) or by adding "
+              "its mean as a constant a step (refund mean: --confounder-ctrl-cost mean, cells iidmean_*), against the same "
               "trained on the env's own cost (iid_*); the oracle's lead is the oracle minus SAC under each. 95% Welch t "
               "interval (over the two cells, or the four for the lead); detectable: the smallest difference these "
               "seeds would detect (5% test, 80% power).")
-REFUND_COLUMNS = ["method", "evaluation", "seeds (refunded/env's cost)", "refunded", "env's cost",
+REFUND_COLUMNS = ["refund", "method", "evaluation", "seeds (refunded/env's cost)", "refunded", "env's cost",
                   "difference [95% CI]", "detectable", ""]
 
 
@@ -529,7 +537,7 @@ def map_markdown(table_cells, reps=REPS):
                              "residual-share account", SCALED_HOW, SCALED_COLUMNS,
                              [scaled_row(sac_iid, oracle_iid, small, small_oracle)])
         clean_sac = get("none_sac")
-        costs = [cost_row(c, m, get(f"{c}_{m}"), clean_sac) for c in ("iid", "iidrefund", *MEMORY_CONFOUNDERS)
+        costs = [cost_row(c, m, get(f"{c}_{m}"), clean_sac) for c in ("iid", *REFUNDS, *MEMORY_CONFOUNDERS)
                  for m in ("sac", "oracle") if clean_sac and get(f"{c}_{m}")]
         if costs:
             lines += section(f"{e}: what training under each noise costs, against SAC trained without it", COST_HOW,
@@ -650,7 +658,7 @@ PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_m
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
-SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iid|ar1|episodic|none)_(.+)$")
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmean|iid|ar1|episodic|none)_(.+)$")
 
 
 def split_label(label):

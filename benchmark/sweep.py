@@ -111,7 +111,8 @@ def equal_hp_cells():
 MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1", "--confounder-rho", "0.95"],
                    "episodic": ["--confounder", "episodic"], "iidinnov": ["--confounder", "iid"],
                    "none": ["--confounder", "none"],
-                   "iidrefund": ["--confounder", "iid", "--confounder-ctrl-cost", "nominal"]}
+                   "iidrefund": ["--confounder", "iid", "--confounder-ctrl-cost", "nominal"],
+                   "iidmean": ["--confounder", "iid", "--confounder-ctrl-cost", "mean"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
@@ -120,8 +121,11 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # iidrefund: iid noise with the env's control cost charged on the nominal action (the noise's own cost refunded),
 # SAC and the oracle, on Ant-v4 only: there the noise alone costs 0.9 a step against a healthy reward of 1
 # (docs/results.md, Ant); Reacher has no control_cost to move, Hopper's and Walker2d's weights are 1e-3
-MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle")}  # only some methods
-MAP_ENVS = {"iidrefund": ("Ant-v4",)}  # a confounder on some envs only; every other one on each of --env-ids
+# iidmean: the same noise on the env's own cost plus the noise's mean cost as a constant a step, a refund that the
+# oracle's critic (on a + u) can see, where iidrefund's cost on a is one it cannot
+MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
+            "iidmean": ("sac", "oracle")}  # only some methods
+MAP_ENVS = {"iidrefund": ("Ant-v4",), "iidmean": ("Ant-v4",)}  # on some envs only; every other one on each of --env-ids
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 

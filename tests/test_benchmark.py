@@ -485,7 +485,8 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
     (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, SAC
     and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), SAC
-    alone trained without noise, and SAC and the oracle with the noise's control cost refunded on Ant-v4 only."""
+    alone trained without noise, and SAC and the oracle with the noise's control cost refunded (on the nominal action,
+    or its mean as a constant) on Ant-v4 only."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert lines[0] == "mujoco-map: 33 runs, 0 already done, 33 to run"
     clean = [line for line in lines[1:] if "--confounder none" in line]
@@ -517,9 +518,12 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 35 runs, 0 already done, 35 to run"  # Reacher's 33 and the two refunded cells
+    assert ant[0] == "mujoco-map: 37 runs, 0 already done, 37 to run"  # Reacher's 33 and the four refunded cells
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
-        == ["iidrefund_oracle", "iidrefund_sac"]
+        == ["iidmean_oracle", "iidmean_sac", "iidrefund_oracle", "iidrefund_sac"]
+    mean = [line for line in ant[1:] if "--exp-name iidmean_" in line]
+    assert all("--confounder iid --confounder-ctrl-cost mean" in line for line in mean)
+    assert "--critic-action executed" in next(line for line in mean if "iidmean_oracle" in line)
 
 
 def test_every_map_method_has_a_figure_name_and_a_colour():
@@ -585,7 +589,7 @@ def test_noise_cost_rows_compare_each_cell_with_sac_trained_without_noise():
     refund = rng.normal(9.5, 1.0, 4)  # trained with the noise's control cost refunded
     cells = {("none_sac", "Ant-v4"): map_cell(clean), ("iid_sac", "Ant-v4"): map_cell(iid_sac),
              ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("episodic_sac", "Ant-v4"): map_cell([3.0]),
-             ("iidrefund_sac", "Ant-v4"): map_cell(refund)}
+             ("iidrefund_sac", "Ant-v4"): map_cell(refund), ("iidmean_oracle", "Ant-v4"): map_cell(refund - 8.0)}
     lines = report_py.map_markdown(cells, reps=50)
 
     def row(c, m):
@@ -593,7 +597,8 @@ def test_noise_cost_rows_compare_each_cell_with_sac_trained_without_noise():
 
     for (c, m), x, verdict in ((("iid", "sac"), iid_sac, "below SAC without noise"),
                                (("ar1", "oracle"), ar1_oracle, "not resolved"),
-                               (("iidrefund", "sac"), refund, "not resolved")):
+                               (("iidrefund", "sac"), refund, "not resolved"),
+                               (("iidmean", "oracle"), refund - 8.0, "below SAC without noise")):
         ci = stats.ttest_ind(x, clean, equal_var=False).confidence_interval()
         d = x.mean() - clean.mean()
         assert f"| {len(x)}/5 | {x.mean():.2f} | {clean.mean():.2f} | {d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] |" in row(c, m)
@@ -620,8 +625,8 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
              ("iidrefund_sac", "Ant-v4"): map_cell(refund_sac), ("iidrefund_oracle", "Ant-v4"): map_cell(refund_oracle)}
     lines = report_py.map_markdown(cells, reps=50)
 
-    def row(first, n="clean"):
-        return next(line for line in lines if line.startswith(f"| {first} | {n} |"))
+    def row(first, n="clean", refund="nominal"):
+        return next(line for line in lines if line.startswith(f"| {refund} | {first} | {n} |"))
 
     for m, x, ref, verdict in (("sac", refund_sac, sac, "the refund raises it"),
                                ("oracle", refund_oracle, oracle, "not resolved")):
@@ -633,11 +638,21 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
     d, lo, hi, mde = report_py.did(refund_sac, refund_oracle, sac, oracle)
     lead, lead_iid = refund_oracle.mean() - refund_sac.mean(), oracle.mean() - sac.mean()
     assert d == pytest.approx(lead - lead_iid) and lo < d < hi < 0
-    assert row("oracle - SAC") == (f"| oracle - SAC | clean | 4/3/5/3 | {lead:+.2f} | {lead_iid:+.2f} | {d:+.2f} "
-                                   f"[{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | the refund lowers the lead |")
+    assert row("oracle - SAC") == (f"| nominal | oracle - SAC | clean | 4/3/5/3 | {lead:+.2f} | {lead_iid:+.2f} | "
+                                   f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | the refund lowers the lead |")
     lower = {**cells, ("iidrefund_oracle", "Ant-v4"): map_cell(oracle - 5.0 + rng.normal(0, 0.1, 3))}
     assert next(line for line in report_py.map_markdown(lower, reps=50)
-                if line.startswith("| oracle | clean |")).endswith("| the refund lowers it |")
+                if line.startswith("| nominal | oracle | clean |")).endswith("| the refund lowers it |")
+    # the mean refund's cells in rows of their own, against the same cells on the env's cost
+    mean_sac, mean_oracle = rng.normal(7.0, 1.0, 3), rng.normal(12.0, 1.0, 3)
+    both = {**cells, ("iidmean_sac", "Ant-v4"): map_cell(mean_sac), ("iidmean_oracle", "Ant-v4"): map_cell(mean_oracle)}
+    lines = report_py.map_markdown(both, reps=50)
+    assert row("sac", refund="mean").startswith(f"| mean | sac | clean | 3/5 | {mean_sac.mean():.2f} | {sac.mean():.2f} |")
+    assert row("sac", refund="mean").endswith("| the refund raises it |")
+    d, lo, hi, mde = report_py.did(mean_sac, mean_oracle, sac, oracle)
+    assert row("oracle - SAC", refund="mean").startswith(
+        f"| mean | oracle - SAC | clean | 3/3/5/3 | {mean_oracle.mean() - mean_sac.mean():+.2f} | {lead_iid:+.2f} | {d:+.2f} ")
+    assert sum(line.startswith("| nominal | ") for line in lines) == sum(line.startswith("| mean | ") for line in lines) == 6
     # the seeds table says how the refunded runs were trained, and runs from before the field existed as one entry
     import dataclasses
 
@@ -654,7 +669,7 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
     assert "| 100k | iid mean=0.0 std=0.5 |" in seeds_table
     del cells[("iidrefund_sac", "Ant-v4")]
     lines = report_py.map_markdown(cells, reps=50)
-    assert not any(line.startswith(("| sac | clean |", "| oracle - SAC |")) for line in lines)
+    assert not any(line.startswith(("| nominal | sac | clean |", "| nominal | oracle - SAC |")) for line in lines)
     del cells[("iidrefund_oracle", "Ant-v4")]
     assert not any("refunded" in line for line in report_py.map_markdown(cells, reps=50))
 

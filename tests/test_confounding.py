@@ -1,5 +1,6 @@
 """The confounder wrapper: statistics, memory, clipping, seeding, validation, gymnasium's env checker."""
 import dataclasses
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -148,8 +149,9 @@ def test_same_seed_same_noise(kind):
         (dict(horizon=-1), "horizon H must be >= 0"),
         (dict(prob=1.5), r"prob \(alpha\) must lie in \[0, 1\]"),
         (dict(prob=-0.1), r"prob \(alpha\) must lie in \[0, 1\]"),
-        (dict(ctrl_cost="both"), "ctrl_cost must be one of executed, nominal, got 'both'"),
+        (dict(ctrl_cost="both"), "ctrl_cost must be one of executed, nominal, mean, got 'both'"),
         (dict(ctrl_cost="nominal"), r"ctrl_cost 'nominal' needs an env with a control_cost\(action\) method"),
+        (dict(ctrl_cost="mean"), r"ctrl_cost 'mean' needs an env with a control_cost\(action\) method"),
     ],
 )
 def test_bad_parameters_rejected(kw, match):
@@ -327,7 +329,7 @@ def test_nominal_ctrl_cost_moves_the_control_cost_from_the_executed_action_to_th
     actions = rng.uniform(-1, 1, size=(40, 8)).astype(np.float32)
     actions[:20] = 0.0
     steps = {}
-    for ctrl_cost in confounding.CTRL_COSTS:
+    for ctrl_cost in ("executed", "nominal"):
         env = confounding.make("Ant-v4", dataclasses.replace(cfg, ctrl_cost=ctrl_cost), seed=1)
         assert env.confounder.ctrl_cost == ctrl_cost and gym.make(env.spec).confounder == env.confounder
         env.reset(seed=2)
@@ -342,6 +344,46 @@ def test_nominal_ctrl_cost_moves_the_control_cost_from_the_executed_action_to_th
         if term:
             break
     assert len(refund) > 20 and min(refund[:20]) > 0.1  # std 0.5 on 8 actuators: about 0.9 a step
+
+
+def _clipped_square_mean(std, bound=1.0):
+    """E clip(u, -bound, bound)^2 for u ~ N(0, std^2), in closed form (E u^2 1{|u| < b} = std^2 (2 Phi(h) - 1) -
+    2 std b phi(h), h = b / std)."""
+    h = bound / std
+    cdf, pdf = 0.5 * (1 + math.erf(h / math.sqrt(2))), math.exp(-h * h / 2) / math.sqrt(2 * math.pi)
+    return std**2 * (2 * cdf - 1) - 2 * std * bound * pdf + 2 * bound**2 * (1 - cdf)
+
+
+def test_mean_ctrl_cost_adds_the_noise_s_mean_cost_as_a_constant():
+    """Test that with ctrl_cost mean Ant-v4 runs exactly as with its own reward (the same observations, noise and
+    ends) and each reward is the env's own plus one constant, the noise's mean control cost with the zero action:
+    0.5 * 8 * E clip(u)^2 on Ant-v4 (0.92 at std 0.5), 0.1 * 6 * E clip(u)^2 on HalfCheetah-v4, the marginal std for
+    ma noise and one scalar for every actuator when shared; that the spec remakes it with the same refund; and that
+    it refuses noise that is not additive."""
+    cfg = confounding.Confounder("iid", std=0.5)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(40, 8)).astype(np.float32)
+    steps, envs = {}, {}
+    for ctrl_cost in ("executed", "mean"):
+        env = envs[ctrl_cost] = confounding.make("Ant-v4", dataclasses.replace(cfg, ctrl_cost=ctrl_cost), seed=1)
+        env.reset(seed=2)
+        steps[ctrl_cost] = [env.step(a) for a in actions]
+    refund = envs["mean"].refund
+    assert envs["executed"].refund == 0.0 and gym.make(envs["mean"].spec).refund == refund
+    assert refund == pytest.approx(0.5 * 8 * _clipped_square_mean(0.5), abs=0.01)
+    for (obs, r, term, trunc, info), (obs2, r2, term2, trunc2, info2) in zip(*steps.values()):
+        np.testing.assert_array_equal(obs, obs2)
+        np.testing.assert_array_equal(info["u"], info2["u"])
+        assert (term, trunc) == (term2, trunc2) and r2 == r + refund
+        if term:
+            break
+    cheetah = confounding.make("HalfCheetah-v4", dataclasses.replace(cfg, std=0.3, ctrl_cost="mean"), seed=1)
+    assert cheetah.refund == pytest.approx(0.1 * 6 * _clipped_square_mean(0.3), abs=0.005)
+    ma = confounding.Confounder("ma", std=0.5, horizon=3, ma_average=True, ctrl_cost="mean")  # marginal std 0.25
+    assert confounding.make("Ant-v4", ma, seed=1).refund == pytest.approx(4 * _clipped_square_mean(0.25), abs=0.01)
+    shared = confounding.Confounder("iid", std=0.5, shared=True, ctrl_cost="mean")  # the same mean, eight times the
+    assert confounding.make("Ant-v4", shared, seed=1).refund == pytest.approx(refund, abs=0.03)  # variance of a sum
+    with pytest.raises(ValueError, match="ctrl_cost 'mean' needs additive noise; replace is not"):
+        confounding.make("Ant-v4", confounding.Confounder("replace", prob=0.2, ctrl_cost="mean"))
 
 
 def test_constructor_seed_decides_without_a_reset_seed():
