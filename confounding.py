@@ -53,11 +53,12 @@ KINDS = ("none", "iid", "ar1", "episodic", "ma", "replace")
 """Confounder kinds: ``none`` clean; ``iid`` the paper's; ``ar1``, ``episodic`` and ``ma`` carry memory (a backdoor
 path opens); ``replace`` is Tessler et al.'s action-robustness perturbation, a control, not a confounder."""
 
-CTRL_COSTS = ("executed", "nominal", "mean")
+CTRL_COSTS = ("executed", "nominal", "mean", "expected")
 """Which action the env's control cost is charged on: ``executed`` (the env's own reward, on a + u), ``nominal``
-(on a: the noise's own control cost refunded), or ``mean`` (on a + u, with the noise's mean cost refunded as a
-constant a step, so the reward stays a function of the executed action): training-only devices to tell what the
-noise costs from what it confounds (docs/confounders.md)."""
+(on a: the noise's own control cost refunded), ``mean`` (on a + u, with the noise's mean cost refunded as a
+constant a step, so the reward stays a function of the executed action), or ``expected`` (on a, plus the noise's
+mean cost as a constant a step: the env's cost on average, without the randomness u adds to it): training-only
+devices to tell what the noise costs from what it confounds (docs/confounders.md)."""
 
 LQ_ID = "ConfoundedLQ-v0"
 
@@ -126,7 +127,9 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``control_cost`` c (MuJoCo locomotion tasks have one): the noise no longer pays for itself. With
     ``ctrl_cost="mean"`` it is ``r + refund``, the constant ``refund`` the noise's mean cost with the zero action
     (``mean_noise_cost``): the same refund on average (exactly, unclipped, where c is quadratic: E c(a + u) - c(a)
-    is then c's weight times E|u|^2 for every a), but a function of what an executed-action critic sees. Randomness comes
+    is then c's weight times E|u|^2 for every a), but a function of what an executed-action critic sees. With
+    ``ctrl_cost="expected"`` it is the nominal one less ``refund``: the env's own cost on average (the same identity),
+    with none of the randomness that u adds to the reward. Randomness comes
     from the wrapper's own generator, seeded by ``seed`` and reseeded by ``reset(seed=...)``, independent of the
     environment's.
 
@@ -156,11 +159,11 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ):
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"ConfoundedAction needs a Box action space, got {type(env.action_space).__name__}")
-        if ctrl_cost in ("nominal", "mean") and not callable(getattr(env.unwrapped, "control_cost", None)):
+        if ctrl_cost in CTRL_COSTS[1:] and not callable(getattr(env.unwrapped, "control_cost", None)):
             raise ValueError(f"ctrl_cost {ctrl_cost!r} needs an env with a control_cost(action) method (MuJoCo "
                              f"locomotion: Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer); {env.unwrapped} has none")
-        if ctrl_cost == "mean" and kind == "replace":
-            raise ValueError("ctrl_cost 'mean' needs additive noise; replace is not (use nominal)")
+        if ctrl_cost in ("mean", "expected") and kind == "replace":
+            raise ValueError(f"ctrl_cost {ctrl_cost!r} needs additive noise; replace is not (use nominal)")
         gym.utils.RecordConstructorArgs.__init__(self, kind=kind, mean=mean, std=std, rho=rho, clip=clip, seed=seed,
                                                  horizon=horizon, ma_average=ma_average, shared=shared, prob=prob,
                                                  ctrl_cost=ctrl_cost)
@@ -169,7 +172,7 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.rng = np.random.default_rng(seed)
         self.u = np.zeros(env.action_space.shape)
         self._history = np.zeros((horizon + 1, *env.action_space.shape))
-        self.refund = mean_noise_cost(env, self.confounder) if ctrl_cost == "mean" else 0.0
+        self.refund = mean_noise_cost(env, self.confounder) if ctrl_cost in ("mean", "expected") else 0.0
 
     def _draw(self, scale: float) -> np.ndarray:
         c = self.confounder
@@ -221,11 +224,13 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         executed = self._advance(action)
         sent = executed.astype(self.action_space.dtype)
         obs, reward, terminated, truncated, info = self.env.step(sent)
-        if self.confounder.ctrl_cost == "nominal":
+        if self.confounder.ctrl_cost in ("nominal", "expected"):
             cost = self.env.unwrapped.control_cost
             reward = reward + cost(sent) - cost(action)
-        elif self.confounder.ctrl_cost == "mean":
+        if self.confounder.ctrl_cost == "mean":
             reward = reward + self.refund
+        elif self.confounder.ctrl_cost == "expected":
+            reward = reward - self.refund
         info["u"] = self.u.copy()
         info["executed_action"] = executed.copy()
         return obs, reward, terminated, truncated, info

@@ -116,7 +116,8 @@ class RunArgs:
     confounder_ctrl_cost: str = "executed"
     """training only: charge the env's control cost on the executed action (executed: the env's own reward), on
     the nominal one (nominal: the noise's own cost refunded), or on the executed one less the noise's mean cost, a
-    constant a step (mean: a refund a critic of a + u can see); MuJoCo locomotion envs; evaluation scores the env's own"""
+    constant a step (mean: a refund a critic of a + u can see), or on the nominal one plus that constant (expected: the
+    env's cost on average, without the noise's randomness); MuJoCo locomotion envs; evaluation scores the env's own"""
     history: int = 0
     """the agent observes its last H transitions (observation, its own nominal action, a has-past mask) beside s_t,
     in training and evaluation (confounding.History, outside the confounder); 0: memoryless, as in the paper"""

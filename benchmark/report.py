@@ -439,12 +439,14 @@ def cost_row(c, method, cell, clean_sac):
     return pair_row(c, method, cell, clean_sac, "clean", "above SAC without noise", "below SAC without noise")
 
 
-REFUNDS = {"iidrefund": "nominal", "iidmean": "mean"}  # cell setting: its --confounder-ctrl-cost
+# cell setting: its --confounder-ctrl-cost
+REFUNDS = {"iidrefund": "nominal", "iidmean": "mean", "iidexpected": "expected"}
 
 
 def refund_rows(get):
-    """What the noise's own control cost does (cells iidrefund_*, the cost charged on the nominal action, and
-    iidmean_*, the noise's mean cost refunded as a constant, against iid_*, the env's own reward), per refund and
+    """What the noise's own control cost does (cells iidrefund_*, the cost charged on the nominal action,
+    iidmean_*, the noise's mean cost refunded as a constant, and iidexpected_*, the cost on the nominal action plus
+    that constant, its randomness alone refunded, against iid_*, the env's own reward), per refund and
     evaluation: each of SAC and the oracle refunded less the same on the env's cost, and the oracle's lead over SAC
     refunded less its lead on the env's cost (``did`` over the four cells)."""
     sac_iid, oracle_iid = get("iid_sac"), get("iid_oracle")
@@ -475,7 +477,9 @@ COST_COLUMNS = ["trained under", "method", "seeds (method/without noise)", "clea
 REFUND_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every evaluation on the env's own reward: "
               "trained under iid noise (std 0.5) with the noise's own control cost refunded, by charging the cost on "
               "the nominal action (refund nominal: --confounder-ctrl-cost nominal, cells iidrefund_*) or by adding "
-              "its mean as a constant a step (refund mean: --confounder-ctrl-cost mean, cells iidmean_*), against the same "
+              "its mean as a constant a step (refund mean: --confounder-ctrl-cost mean, cells iidmean_*), or its randomness "
+              "alone, by charging the cost on the nominal action plus that constant (refund expected: "
+              "--confounder-ctrl-cost expected, cells iidexpected_*), against the same "
               "trained on the env's own cost (iid_*); the oracle's lead is the oracle minus SAC under each. 95% Welch t "
               "interval (over the two cells, or the four for the lead); detectable: the smallest difference these "
               "seeds would detect (5% test, 80% power).")
@@ -658,7 +662,7 @@ PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_m
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
-SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmean|iid|ar1|episodic|none)_(.+)$")
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmean|iidexpected|iid|ar1|episodic|none)_(.+)$")
 
 
 def split_label(label):

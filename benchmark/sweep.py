@@ -112,7 +112,8 @@ MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1"
                    "episodic": ["--confounder", "episodic"], "iidinnov": ["--confounder", "iid"],
                    "none": ["--confounder", "none"],
                    "iidrefund": ["--confounder", "iid", "--confounder-ctrl-cost", "nominal"],
-                   "iidmean": ["--confounder", "iid", "--confounder-ctrl-cost", "mean"]}
+                   "iidmean": ["--confounder", "iid", "--confounder-ctrl-cost", "mean"],
+                   "iidexpected": ["--confounder", "iid", "--confounder-ctrl-cost", "expected"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
@@ -123,9 +124,12 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # (docs/results.md, Ant); Reacher has no control_cost to move, Hopper's and Walker2d's weights are 1e-3
 # iidmean: the same noise on the env's own cost plus the noise's mean cost as a constant a step, a refund that the
 # oracle's critic (on a + u) can see, where iidrefund's cost on a is one it cannot
+# iidexpected: the cost on the nominal action plus that constant, the env's cost on average without the randomness
+# u adds to SAC's reward; SAC only (the oracle's critic does not see a), to split iidrefund's gain over iidmean
 MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
-            "iidmean": ("sac", "oracle")}  # only some methods
-MAP_ENVS = {"iidrefund": ("Ant-v4",), "iidmean": ("Ant-v4",)}  # on some envs only; every other one on each of --env-ids
+            "iidmean": ("sac", "oracle"), "iidexpected": ("sac",)}  # only some methods
+# on some envs only; every other confounder on each of --env-ids
+MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected")}
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 

@@ -149,9 +149,10 @@ def test_same_seed_same_noise(kind):
         (dict(horizon=-1), "horizon H must be >= 0"),
         (dict(prob=1.5), r"prob \(alpha\) must lie in \[0, 1\]"),
         (dict(prob=-0.1), r"prob \(alpha\) must lie in \[0, 1\]"),
-        (dict(ctrl_cost="both"), "ctrl_cost must be one of executed, nominal, mean, got 'both'"),
+        (dict(ctrl_cost="both"), "ctrl_cost must be one of executed, nominal, mean, expected, got 'both'"),
         (dict(ctrl_cost="nominal"), r"ctrl_cost 'nominal' needs an env with a control_cost\(action\) method"),
         (dict(ctrl_cost="mean"), r"ctrl_cost 'mean' needs an env with a control_cost\(action\) method"),
+        (dict(ctrl_cost="expected"), r"ctrl_cost 'expected' needs an env with a control_cost\(action\) method"),
     ],
 )
 def test_bad_parameters_rejected(kw, match):
@@ -384,6 +385,34 @@ def test_mean_ctrl_cost_adds_the_noise_s_mean_cost_as_a_constant():
     assert confounding.make("Ant-v4", shared, seed=1).refund == pytest.approx(refund, abs=0.03)  # variance of a sum
     with pytest.raises(ValueError, match="ctrl_cost 'mean' needs additive noise; replace is not"):
         confounding.make("Ant-v4", confounding.Confounder("replace", prob=0.2, ctrl_cost="mean"))
+
+
+def test_expected_ctrl_cost_charges_the_nominal_action_plus_the_noise_s_mean_cost():
+    """Test that with ctrl_cost expected Ant-v4 runs exactly as with its own reward (the same observations, noise
+    and ends) and each reward is the nominal one less the noise's mean cost, ``mean``'s constant: the env's cost on
+    average, with a reward that is the same for every u at a given a (the randomness u adds to the reward gone);
+    that the spec remakes it; and that it refuses noise that is not additive."""
+    cfg = confounding.Confounder("iid", std=0.5)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(40, 8)).astype(np.float32)
+    steps, envs = {}, {}
+    for ctrl_cost in ("nominal", "expected", "mean"):
+        env = envs[ctrl_cost] = confounding.make("Ant-v4", dataclasses.replace(cfg, ctrl_cost=ctrl_cost), seed=1)
+        env.reset(seed=2)
+        steps[ctrl_cost] = [env.step(a) for a in actions]
+    refund = envs["expected"].refund
+    assert refund == envs["mean"].refund and gym.make(envs["expected"].spec).confounder == envs["expected"].confounder
+    assert refund == pytest.approx(0.5 * 8 * _clipped_square_mean(0.5), abs=0.01)
+    n = 0
+    for (obs, r, term, trunc, info), (obs2, r2, term2, trunc2, info2) in zip(steps["nominal"], steps["expected"]):
+        np.testing.assert_array_equal(obs, obs2)
+        np.testing.assert_array_equal(info["u"], info2["u"])
+        assert (term, trunc) == (term2, trunc2) and r2 == pytest.approx(r - refund, abs=1e-9)
+        n += 1
+        if term:
+            break
+    assert n > 20
+    with pytest.raises(ValueError, match="ctrl_cost 'expected' needs additive noise; replace is not"):
+        confounding.make("Ant-v4", confounding.Confounder("replace", prob=0.2, ctrl_cost="expected"))
 
 
 def test_constructor_seed_decides_without_a_reset_seed():

@@ -227,7 +227,7 @@ SHARED_REFUSALS = [
     (["--confounder", "ar1", "--confounder-rho", "1.5"], "--confounder: "),
     (["--eval-confounder", "ar1", "--eval-confounder-rho", "1.5"], "--eval-confounder: "),
     (["--confounder-ctrl-cost", "nominal"], "--confounder: ctrl_cost 'nominal' needs an env with a control_cost"),
-    (["--confounder-ctrl-cost", "both"], "--confounder: confounder ctrl_cost must be one of executed, nominal, mean"),
+    (["--confounder-ctrl-cost", "both"], "--confounder: confounder ctrl_cost must be one of executed, nominal, mean, expected"),
     (["--capture-video"], '--capture-video needs moviepy: pip install -e ".[video]"'),
 ]
 # values at the edges of what check_args allows, each accepted
