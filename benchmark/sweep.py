@@ -124,10 +124,10 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # (docs/results.md, Ant); Reacher has no control_cost to move, Hopper's and Walker2d's weights are 1e-3
 # iidmean: the same noise on the env's own cost plus the noise's mean cost as a constant a step, a refund that the
 # oracle's critic (on a + u) can see, where iidrefund's cost on a is one it cannot
-# iidexpected: the cost on the nominal action plus that constant, the env's cost on average without the randomness
-# u adds to SAC's reward; SAC only (the oracle's critic does not see a), to split iidrefund's gain over iidmean
+# iidexpected: the cost on the nominal action plus that constant, the env's cost on average: for SAC without the
+# randomness u adds to its reward, for the oracle (whose critic does not see a) with randomness its view lacked
 MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
-            "iidmean": ("sac", "oracle"), "iidexpected": ("sac",)}  # only some methods
+            "iidmean": ("sac", "oracle"), "iidexpected": ("sac", "oracle")}  # only some methods
 # on some envs only; every other confounder on each of --env-ids
 MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected")}
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET

@@ -518,9 +518,11 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 38 runs, 0 already done, 38 to run"  # Reacher's 33 and the five refunded cells
+    assert ant[0] == "mujoco-map: 39 runs, 0 already done, 39 to run"  # Reacher's 33 and the six refunded cells
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
-        == ["iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidrefund_oracle", "iidrefund_sac"]
+        == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidrefund_oracle",
+            "iidrefund_sac"]
+    assert "--critic-action executed" in next(line for line in ant if "iidexpected_oracle" in line)
     assert "--confounder iid --confounder-ctrl-cost expected" in next(line for line in ant if "iidexpected_sac" in line)
     mean = [line for line in ant[1:] if "--exp-name iidmean_" in line]
     assert all("--confounder iid --confounder-ctrl-cost mean" in line for line in mean)
@@ -654,7 +656,7 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
     assert row("oracle - SAC", refund="mean").startswith(
         f"| mean | oracle - SAC | clean | 3/3/5/3 | {mean_oracle.mean() - mean_sac.mean():+.2f} | {lead_iid:+.2f} | {d:+.2f} ")
     assert sum(line.startswith("| nominal | ") for line in lines) == sum(line.startswith("| mean | ") for line in lines) == 6
-    # the expected cost's SAC alone (no oracle cell): its own rows, and no lead
+    # the expected cost's SAC alone (no oracle cell yet): its own rows, and no lead
     expected_sac = rng.normal(9.0, 1.0, 4)
     lines = report_py.map_markdown({**both, ("iidexpected_sac", "Ant-v4"): map_cell(expected_sac)}, reps=50)
     assert row("sac", n="confounded", refund="expected").startswith(
