@@ -53,7 +53,10 @@ KINDS = ("none", "iid", "ar1", "episodic", "ma", "replace")
 """Confounder kinds: ``none`` clean; ``iid`` the paper's; ``ar1``, ``episodic`` and ``ma`` carry memory (a backdoor
 path opens); ``replace`` is Tessler et al.'s action-robustness perturbation, a control, not a confounder."""
 
-CTRL_COSTS = ("executed", "nominal", "mean", "expected")
+# per ctrl_cost: (the control cost moved from the executed action to the nominal one, the sign with which the
+# noise's mean cost is added to each step's reward)
+_CTRL_COST_TERMS = {"executed": (False, 0), "nominal": (True, 0), "mean": (False, 1), "expected": (True, -1)}
+CTRL_COSTS = tuple(_CTRL_COST_TERMS)
 """Which action the env's control cost is charged on: ``executed`` (the env's own reward, on a + u), ``nominal``
 (on a: the noise's own control cost refunded), ``mean`` (on a + u, with the noise's mean cost refunded as a
 constant a step, so the reward stays a function of the executed action), or ``expected`` (on a, plus the noise's
@@ -159,10 +162,11 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ):
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"ConfoundedAction needs a Box action space, got {type(env.action_space).__name__}")
-        if ctrl_cost in CTRL_COSTS[1:] and not callable(getattr(env.unwrapped, "control_cost", None)):
+        on_nominal, sign = _CTRL_COST_TERMS.get(ctrl_cost, (False, 0))  # an unknown value: Confounder names it
+        if (on_nominal or sign) and not callable(getattr(env.unwrapped, "control_cost", None)):
             raise ValueError(f"ctrl_cost {ctrl_cost!r} needs an env with a control_cost(action) method (MuJoCo "
                              f"locomotion: Ant, HalfCheetah, Hopper, Walker2d, Humanoid, Swimmer); {env.unwrapped} has none")
-        if ctrl_cost in ("mean", "expected") and kind == "replace":
+        if sign and kind == "replace":
             raise ValueError(f"ctrl_cost {ctrl_cost!r} needs additive noise; replace is not (use nominal)")
         gym.utils.RecordConstructorArgs.__init__(self, kind=kind, mean=mean, std=std, rho=rho, clip=clip, seed=seed,
                                                  horizon=horizon, ma_average=ma_average, shared=shared, prob=prob,
@@ -172,7 +176,8 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.rng = np.random.default_rng(seed)
         self.u = np.zeros(env.action_space.shape)
         self._history = np.zeros((horizon + 1, *env.action_space.shape))
-        self.refund = mean_noise_cost(env, self.confounder) if ctrl_cost in ("mean", "expected") else 0.0
+        self.refund = mean_noise_cost(env, self.confounder) if sign else 0.0
+        self._on_nominal, self._constant = on_nominal, sign * self.refund
 
     def _draw(self, scale: float) -> np.ndarray:
         c = self.confounder
@@ -224,13 +229,11 @@ class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
         executed = self._advance(action)
         sent = executed.astype(self.action_space.dtype)
         obs, reward, terminated, truncated, info = self.env.step(sent)
-        if self.confounder.ctrl_cost in ("nominal", "expected"):
+        if self._on_nominal:
             cost = self.env.unwrapped.control_cost
             reward = reward + cost(sent) - cost(action)
-        if self.confounder.ctrl_cost == "mean":
-            reward = reward + self.refund
-        elif self.confounder.ctrl_cost == "expected":
-            reward = reward - self.refund
+        if self._constant:
+            reward = reward + self._constant
         info["u"] = self.u.copy()
         info["executed_action"] = executed.copy()
         return obs, reward, terminated, truncated, info
