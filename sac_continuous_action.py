@@ -78,6 +78,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     """the action the critics learn from: the agent's nominal a; the executed a + u (info["executed_action"]; an
     oracle on a simulator, exact where the actuator's output is measured: docs/dosac.md, "Where the bias lives"); or iv, an
     estimate of a + u with u hidden, the agent's own exploration draws as instruments (instruments.py)"""
+    bootstrap_noise: bool = False
+    """--critic-action executed under iid noise: bootstrap from Q(s', pi(s') + u'), u' a fresh draw of the noise
+    (clipped as the env clips a + u), so that the critic values the future as executed under the noise; off, it
+    bootstraps at the noise-free pi(s') as SAC's target does (docs/results.md, Ant)"""
     iv_lags: int = 0
     """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""
     iv_frequency: int = 1000
@@ -202,10 +206,11 @@ class ReplayBuffer:
 
 
 def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_actions, b_next_obs, b_dones,
-                b_rewards, eps, model_loss=0.0, state_dim=0):
+                b_rewards, eps, model_loss=0.0, state_dim=0, next_u=None, low=None, high=None):
     """Soft Bellman residuals of both critics; eps is the N(0, 1) draw of the next actions. With ``model_loss``
     the loss adds that weight times both next-state heads' squared error on o_{t+1} - o_t (the first ``state_dim``
-    columns), divided by the batch's variance of it (so 1 is no better than its mean); that error is returned."""
+    columns), divided by the batch's variance of it (so 1 is no better than its mean); that error is returned.
+    With ``next_u`` (--bootstrap-noise) the target's next action is pi(s') + next_u, clipped to [low, high]."""
     if model_loss:
         delta = b_next_obs[:, :state_dim] - b_obs[:, :state_dim]  # a terminal row's next_obs is its true last one
         (qf1_a_values, model1), (qf2_a_values, model2) = qf1(b_obs, b_actions, True), qf2(b_obs, b_actions, True)
@@ -215,6 +220,10 @@ def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_
         qf1_a_values, qf2_a_values, model_error = qf1(b_obs, b_actions), qf2(b_obs, b_actions), None
     with torch.no_grad():
         next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, eps)
+        if next_u is not None:  # the next action as the env would execute it under a fresh draw of the noise
+            next_state_actions = next_state_actions + next_u
+            if low is not None:
+                next_state_actions = torch.clamp(next_state_actions, low, high)
         qf1_next_target = qf1_target(b_next_obs, next_state_actions)
         qf2_next_target = qf2_target(b_next_obs, next_state_actions)
         min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_state_log_pi
@@ -237,13 +246,14 @@ def actor_loss_fn(actor, qf1, qf2, alpha, b_obs, eps):
 
 
 def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, gamma, data, eps, bf16=False,
-                   model=(0.0, 0)):
+                   model=(0.0, 0), next_u=()):
     """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
-    data = (obs, actions, next_obs, dones, rewards); model = (--model-loss, state_dim). bf16: the loss's hidden
+    data = (obs, actions, next_obs, dones, rewards); model = (--model-loss, state_dim); next_u = (u', low, high) with
+    --bootstrap-noise, else (). bf16: the loss's hidden
     layers in bf16 under autocast (fp32 weights, heads, losses and targets; each weight cast once per step). Returns
     the loss terms, Q-values and the next-state error (None without --model-loss)."""
     with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
-        out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, *model)
+        out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, *model, *next_u)
     q_optimizer.zero_grad()
     out[0].backward()
     q_optimizer.step()
@@ -292,7 +302,11 @@ def final_observations(next_obs, infos):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    experiment.check_args(args)
+    experiment.check_args(args, require=[(
+        not args.bootstrap_noise or (args.critic_action == "executed" and args.confounder == "iid"
+                                     and args.env_id != confounding.LQ_ID),
+        "--bootstrap-noise needs --critic-action executed and --confounder iid on a wrapped env (a fresh draw of u "
+        "is the next step's noise only when u is iid)")])
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
@@ -360,6 +374,10 @@ if __name__ == "__main__":
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
     iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
         args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
+    if args.bootstrap_noise:  # the noise's law and the bounds the env clips a + u to
+        u_shape = (args.batch_size, 1 if confounder.shared else act_dim)
+        bounds = [None if b is None else torch.as_tensor(b, dtype=torch.float32, device=device)
+                  for b in confounding.executed_bounds(args.env_id, confounder, envs.single_action_space)]
 
     @torch.no_grad()
     def policy(x):  # the deterministic action tanh(mean), used by every evaluation: no draw, so no training stream moves
@@ -439,7 +457,9 @@ if __name__ == "__main__":
                 nominal, data[1] = data[1], iv.executed(data[0], data[1], data[2])
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values, model_error = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
-                torch.randn(args.batch_size, act_dim, device=device), bf16, (args.model_loss, state_dim))
+                torch.randn(args.batch_size, act_dim, device=device), bf16, (args.model_loss, state_dim),
+                (confounder.mean + confounder.std * torch.randn(u_shape, device=device), *bounds)
+                if args.bootstrap_noise else ())
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(

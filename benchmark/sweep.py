@@ -113,7 +113,9 @@ MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1"
                    "none": ["--confounder", "none"],
                    "iidrefund": ["--confounder", "iid", "--confounder-ctrl-cost", "nominal"],
                    "iidmean": ["--confounder", "iid", "--confounder-ctrl-cost", "mean"],
-                   "iidexpected": ["--confounder", "iid", "--confounder-ctrl-cost", "expected"]}
+                   "iidexpected": ["--confounder", "iid", "--confounder-ctrl-cost", "expected"],
+                   "iidboot": ["--confounder", "iid", "--bootstrap-noise"],
+                   "iidmeanboot": ["--confounder", "iid", "--confounder-ctrl-cost", "mean", "--bootstrap-noise"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
@@ -126,10 +128,13 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # oracle's critic (on a + u) can see, where iidrefund's cost on a is one it cannot
 # iidexpected: the cost on the nominal action plus that constant, the env's cost on average: for SAC without the
 # randomness u adds to its reward, for the oracle (whose critic does not see a) with randomness its view lacked
+# iidboot, iidmeanboot: the oracle bootstrapping at pi(s') plus a fresh draw of the noise (--bootstrap-noise), on the
+# env's own cost and with its mean refunded: does the noise-free bootstrap shield the oracle from the mean cost?
 MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
-            "iidmean": ("sac", "oracle"), "iidexpected": ("sac", "oracle")}  # only some methods
+            "iidmean": ("sac", "oracle"), "iidexpected": ("sac", "oracle"), "iidboot": ("oracle",),
+            "iidmeanboot": ("oracle",)}  # only some methods
 # on some envs only; every other confounder on each of --env-ids
-MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected")}
+MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected", "iidboot", "iidmeanboot")}
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 

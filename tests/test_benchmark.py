@@ -518,10 +518,14 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 39 runs, 0 already done, 39 to run"  # Reacher's 33 and the six refunded cells
+    assert ant[0] == "mujoco-map: 41 runs, 0 already done, 41 to run"  # Reacher's 33, 6 refunded, 2 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
-        == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidrefund_oracle",
-            "iidrefund_sac"]
+        == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
+            "iidrefund_oracle", "iidrefund_sac"]
+    boot = [line for line in ant[1:] if "--bootstrap-noise" in line]
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == ["iidboot_oracle", "iidmeanboot_oracle"]
+    assert all("--critic-action executed" in line and "--confounder iid" in line for line in boot)
+    assert "--confounder-ctrl-cost mean" in next(line for line in boot if "iidmeanboot_oracle" in line)
     assert "--critic-action executed" in next(line for line in ant if "iidexpected_oracle" in line)
     assert "--confounder iid --confounder-ctrl-cost expected" in next(line for line in ant if "iidexpected_sac" in line)
     mean = [line for line in ant[1:] if "--exp-name iidmean_" in line]

@@ -293,3 +293,51 @@ def test_actor_squashes_onto_an_asymmetric_box(algo):
         for pre, expected in ((0.0, (lo + hi) / 2), (50.0, hi), (-50.0, lo)):
             torch.testing.assert_close(outputs[pre][1], torch.full((4, 2), float(expected)))
         assert (action - mean).abs().max() < 0.1 and torch.all(action >= torch.from_numpy(low))  # std e^-5
+
+
+def test_bootstrap_noise_targets_the_next_action_as_executed_under_a_fresh_draw():
+    """Test that --bootstrap-noise's target reads the target critics at clip(pi(s') + u') with pi's own log-density
+    in the entropy term, that u' = 0 gives SAC's target at pi(s'), and that a u' past the box puts every next
+    action on its bound."""
+    import torch.nn.functional as F
+
+    import sac_continuous_action as sac
+    from test_history import critics_for
+
+    g = torch.Generator().manual_seed(0)
+    obs, next_obs = torch.randn(64, 3, generator=g), torch.randn(64, 3, generator=g)
+    data = [obs, torch.rand(64, 1, generator=g) * 2 - 1, next_obs, torch.zeros(64, 1), torch.randn(64, 1, generator=g)]
+    actor, qfs = critics_for(3, model_dim=0)
+    eps, alpha, low, high = torch.randn(64, 1, generator=g), torch.tensor(0.2), torch.tensor([-1.0]), torch.tensor([1.0])
+
+    def by_hand(u):
+        with torch.no_grad():
+            a, log_pi, _ = actor.get_action(next_obs, eps)
+            a = torch.clamp(a + u, low, high)
+            target = data[4].view(-1) + 0.99 * (torch.min(qfs[2](next_obs, a), qfs[3](next_obs, a)).view(-1)
+                                                 - alpha * log_pi.view(-1))
+        return F.mse_loss(qfs[0](obs, data[1]).view(-1), target)
+
+    plain = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps)
+    zero = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, 0.0, 0, torch.zeros(64, 1), low, high)
+    assert torch.allclose(zero[1], plain[1]) and torch.allclose(plain[1], by_hand(0.0))
+    u = 0.5 * torch.randn(64, 1, generator=g)
+    noisy = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, 0.0, 0, u, low, high)
+    assert torch.allclose(noisy[1], by_hand(u)) and not torch.allclose(noisy[1], plain[1])
+    past = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, 0.0, 0, torch.full((64, 1), 5.0), low, high)
+    assert torch.allclose(past[1], by_hand(5.0))
+    unclipped = sac.critic_loss(actor, *qfs, alpha, 0.99, *data, eps, 0.0, 0, torch.full((64, 1), 5.0))
+    assert not torch.allclose(unclipped[1], past[1])  # no bounds (an unclipped confounder): the sum as it is
+
+
+def test_bootstrap_noise_run_draws_the_next_noise(workdir):
+    """Test that an oracle run with --bootstrap-noise trains (under the env's clipping, on Hopper) to other numbers
+    than the same run without it, and repeats its own numbers: the draws of u' come from the run's seeded stream."""
+    flags = ["sac_continuous_action.py", "--env-id", "Hopper-v4", "--total-timesteps", "400", "--learning-starts",
+             "200", "--batch-size", "32", "--confounder-std", "0.5", "--critic-action", "executed",
+             "--eval-frequency", "0", "--eval-episodes", "1"]
+    returns = {}
+    for name, extra in (("plain", []), ("noisy", ["--bootstrap-noise"]), ("again", ["--bootstrap-noise"])):
+        run_script(*flags, *extra, "--run-name", name, cwd=workdir)
+        returns[name] = read_summary(workdir, name)["eval"]["clean"]["returns"]
+    assert returns["noisy"] == returns["again"] != returns["plain"]
