@@ -302,11 +302,10 @@ def final_observations(next_obs, infos):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    experiment.check_args(args, require=[(
-        not args.bootstrap_noise or (args.critic_action == "executed" and args.confounder == "iid"
-                                     and args.env_id != confounding.LQ_ID),
+    iid_oracle = args.critic_action == "executed" and args.confounder == "iid" and args.env_id != confounding.LQ_ID
+    experiment.check_args(args, require=[(not args.bootstrap_noise or iid_oracle, (
         "--bootstrap-noise needs --critic-action executed and --confounder iid on a wrapped env (a fresh draw of u "
-        "is the next step's noise only when u is iid)")])
+        "is the next step's noise only when u is iid)"))])
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:

@@ -433,6 +433,15 @@ def pair_row(first, second, cell, ref, n, above, below):
             f"| {ref[n]['mean']:.2f} | {contrast_cells(d, lo, hi, mde, above, below)} |")
 
 
+def contrast_row(first, n, b, a, d, c, above, below):
+    """A row of the contrast (a - b) - (c - d) of four cells (``did``), evaluation n: the seeds of b/a/d/c, the two
+    differences, the interval and the verdict (``above`` / ``below``)."""
+    diff, lo, hi, mde = did(b[n]["scores"], a[n]["scores"], d[n]["scores"], c[n]["scores"])
+    seeds = "/".join(str(len(x["seeds"])) for x in (b, a, d, c))
+    return (f"| {first} | {n} | {seeds} | {a[n]['mean'] - b[n]['mean']:+.2f} | {c[n]['mean'] - d[n]['mean']:+.2f} | "
+            f"{contrast_cells(diff, lo, hi, mde, above, below)} |")
+
+
 def cost_row(c, method, cell, clean_sac):
     """What training under confounder c costs a method, evaluated without noise: its mean return less that of SAC
     trained without noise."""
@@ -459,12 +468,31 @@ def refund_rows(get):
                     rows.append(f"| {refund} "
                                 + pair_row(m, n, refunded, own, n, "the refund raises it", "the refund lowers it"))
             if sac and oracle and sac_iid and oracle_iid:
-                d, lo, hi, mde = did(sac[n]["scores"], oracle[n]["scores"], sac_iid[n]["scores"],
-                                     oracle_iid[n]["scores"])
-                seeds = "/".join(str(len(c["seeds"])) for c in (sac, oracle, sac_iid, oracle_iid))
-                rows.append(f"| {refund} | oracle - SAC | {n} | {seeds} | {oracle[n]['mean'] - sac[n]['mean']:+.2f} | "
-                            f"{oracle_iid[n]['mean'] - sac_iid[n]['mean']:+.2f} | "
-                            f"{contrast_cells(d, lo, hi, mde, 'the refund raises the lead', 'the refund lowers the lead')} |")
+                rows.append(contrast_row(f"{refund} | oracle - SAC", n, sac, oracle, sac_iid, oracle_iid,
+                                         "the refund raises the lead", "the refund lowers the lead"))
+    return rows
+
+
+# cell setting with --bootstrap-noise: the same setting without it (the oracle's only)
+BOOTS = {"iidboot": "iid", "iidmeanboot": "iidmean"}
+
+
+def boot_rows(get):
+    """What --bootstrap-noise does to the oracle (iidboot_oracle on the env's own cost, iidmeanboot_oracle with the
+    noise's mean cost refunded), per evaluation: each against the oracle without it on the same cost, and, where
+    all four cells are there, the interaction: the effect with the mean cost paid less the effect with it refunded
+    (``did`` over the four cells)."""
+    rows = []
+    for n in ("clean", "confounded"):
+        pairs = [(get(f"{boot}_oracle"), get(f"{plain}_oracle")) for boot, plain in BOOTS.items()]
+        for (cell, ref), cost in zip(pairs, ("executed (the env's own)", "mean refunded")):
+            if cell and ref:
+                rows.append(pair_row(cost, n, cell, ref, n, "the noisy bootstrap raises it",
+                                     "the noisy bootstrap lowers it"))
+        if all(cell and ref for cell, ref in pairs):
+            (paid, paid_ref), (refunded, refunded_ref) = pairs
+            rows.append(contrast_row("paid less refunded", n, paid_ref, paid, refunded_ref, refunded,
+                                     "it lowers less with the mean paid", "it lowers more with the mean paid"))
     return rows
 
 
@@ -483,6 +511,15 @@ REFUND_HOW = ("Each the mean over seeds of its runs' mean evaluation return, eve
               "trained on the env's own cost (iid_*); the oracle's lead is the oracle minus SAC under each. 95% Welch t "
               "interval (over the two cells, or the four for the lead); detectable: the smallest difference these "
               "seeds would detect (5% test, 80% power).")
+BOOT_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every evaluation on the env's own reward: the "
+            "oracle (SAC with --critic-action executed) trained under iid noise (std 0.5) with --bootstrap-noise, its "
+            "target at clip(pi(s') + u') for a fresh draw u' of the noise, against the same oracle bootstrapping at "
+            "pi(s'), on the env's own control cost (cells iidboot_oracle, iid_oracle) and with the noise's mean cost "
+            "refunded (--confounder-ctrl-cost mean: iidmeanboot_oracle, iidmean_oracle). The row 'paid less "
+            "refunded' gives the noisy bootstrap's effect on each cost and their difference. 95% Welch t interval; "
+            "detectable: the smallest difference these seeds would detect (5% test, 80% power).")
+BOOT_COLUMNS = ["control cost", "evaluation", "seeds", "noisy bootstrap", "noise-free bootstrap",
+                "difference [95% CI]", "detectable", ""]
 REFUND_COLUMNS = ["refund", "method", "evaluation", "seeds (refunded/env's cost)", "refunded", "env's cost",
                   "difference [95% CI]", "detectable", ""]
 
@@ -549,6 +586,9 @@ def map_markdown(table_cells, reps=REPS):
         if refunds := refund_rows(get):
             lines += section(f"{e}: what the noise's own control cost does, against the same cells with it refunded",
                              REFUND_HOW, REFUND_COLUMNS, refunds)
+        if boots := boot_rows(get):
+            lines += section(f"{e}: the oracle bootstrapping at its next action under a fresh draw of the noise",
+                             BOOT_HOW, BOOT_COLUMNS, boots)
         if rows:
             lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
                              "Mean +- s.e. over seeds; P(X > Y) by rliable with a 95% bootstrap interval (0.5: no "

@@ -688,6 +688,40 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
     assert not any("refunded" in line for line in report_py.map_markdown(cells, reps=50))
 
 
+def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
+    """Test the report's --bootstrap-noise section: each noisy-bootstrap oracle cell against the oracle on the same
+    control cost (Welch's interval of the difference, its verdict), the interaction only where all four cells are
+    there, as (paid effect) - (refunded effect), and no section without the noisy cells."""
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    oracle, boot = rng.normal(550.0, 20.0, 5), rng.normal(150.0, 20.0, 4)
+    mean_oracle, mean_boot = rng.normal(690.0, 20.0, 4), rng.normal(680.0, 20.0, 4)
+    cells = {("iid_oracle", "Ant-v4"): map_cell(oracle), ("iidboot_oracle", "Ant-v4"): map_cell(boot)}
+
+    def rows(table):
+        return [line for line in report_py.map_markdown(table, reps=50)
+                if line.startswith(("| executed (the env's own) |", "| mean refunded |", "| paid less refunded |"))]
+
+    one = rows(cells)
+    ci = stats.ttest_ind(boot, oracle, equal_var=False).confidence_interval()
+    d = boot.mean() - oracle.mean()
+    assert one[0] == (f"| executed (the env's own) | clean | 4/5 | {boot.mean():.2f} | {oracle.mean():.2f} | "
+                      f"{d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] | "
+                      f"{report_py.did(oracle, boot, oracle, boot, 0.0)[3]:.2f} | the noisy bootstrap lowers it |")
+    assert len(one) == 2 and one[1].startswith("| executed (the env's own) | confounded |")
+    full = rows({**cells, ("iidmean_oracle", "Ant-v4"): map_cell(mean_oracle),
+                 ("iidmeanboot_oracle", "Ant-v4"): map_cell(mean_boot)})
+    assert len(full) == 6
+    d, lo, hi, mde = report_py.did(oracle, boot, mean_oracle, mean_boot)
+    assert d == pytest.approx((boot.mean() - oracle.mean()) - (mean_boot.mean() - mean_oracle.mean())) and hi < 0
+    assert full[2] == (f"| paid less refunded | clean | 5/4/4/4 | {boot.mean() - oracle.mean():+.2f} | "
+                       f"{mean_boot.mean() - mean_oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
+                       "it lowers more with the mean paid |")
+    assert full[1].startswith("| mean refunded | clean | 4/4 |") and full[1].endswith("| not resolved |")
+    assert rows({("iid_oracle", "Ant-v4"): map_cell(oracle)}) == []
+
+
 def test_difference_in_differences_and_its_table(tmp_path):
     """Test that the map's effect is (oracle - SAC) under memory noise minus the same under iid, that its interval
     is Welch's (centred on it, half-width t_0.975 standard errors at the Welch-Satterthwaite degrees of freedom),

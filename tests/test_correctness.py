@@ -300,9 +300,9 @@ def test_bootstrap_noise_targets_the_next_action_as_executed_under_a_fresh_draw(
     in the entropy term, that u' = 0 gives SAC's target at pi(s'), and that a u' past the box puts every next
     action on its bound."""
     import torch.nn.functional as F
+    from test_history import critics_for
 
     import sac_continuous_action as sac
-    from test_history import critics_for
 
     g = torch.Generator().manual_seed(0)
     obs, next_obs = torch.randn(64, 3, generator=g), torch.randn(64, 3, generator=g)
