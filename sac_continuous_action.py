@@ -249,9 +249,9 @@ def update_critics(actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, 
                    model=(0.0, 0), next_u=()):
     """One critic step (LeanRL's update_main): both critics' soft Bellman residuals (``critic_loss``), backward, Adam;
     data = (obs, actions, next_obs, dones, rewards); model = (--model-loss, state_dim); next_u = (u', low, high) with
-    --bootstrap-noise, else (). bf16: the loss's hidden
-    layers in bf16 under autocast (fp32 weights, heads, losses and targets; each weight cast once per step). Returns
-    the loss terms, Q-values and the next-state error (None without --model-loss)."""
+    --bootstrap-noise, else (). bf16: the loss's hidden layers in bf16 under autocast (fp32 weights, heads, losses
+    and targets; each weight cast once per step). Returns the loss terms, Q-values and the next-state error (None
+    without --model-loss)."""
     with torch.autocast(eps.device.type, torch.bfloat16, enabled=bf16):  # the backward runs outside, as torch advises
         out = critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, *data, eps, *model, *next_u)
     q_optimizer.zero_grad()
