@@ -526,6 +526,9 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == ["iidboot_oracle", "iidmeanboot_oracle"]
     assert all("--critic-action executed" in line and "--confounder iid" in line for line in boot)
     assert "--confounder-ctrl-cost mean" in next(line for line in boot if "iidmeanboot_oracle" in line)
+    cheetah = sweep("--experiment", "mujoco-map", "--env-ids", "HalfCheetah-v4", "--cells", "iidboot_oracle",
+                    "iidmeanboot_oracle", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
+    assert cheetah[0] == "mujoco-map: 1 runs, 0 already done, 1 to run" and "--exp-name iidboot_oracle " in cheetah[1]
     assert "--critic-action executed" in next(line for line in ant if "iidexpected_oracle" in line)
     assert "--confounder iid --confounder-ctrl-cost expected" in next(line for line in ant if "iidexpected_sac" in line)
     mean = [line for line in ant[1:] if "--exp-name iidmean_" in line]
