@@ -135,7 +135,8 @@ MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac"
             "iidmeanboot": ("oracle",)}  # only some methods
 # on some envs only; every other confounder on each of --env-ids
 MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected", "iidmeanboot")}
-MAP_ENVS["iidboot"] = ("Ant-v4", "HalfCheetah-v4")  # and where no termination makes surviving's worth depend on it
+# iidboot also on HalfCheetah-v4, the control: without termination the mean cost cannot change what surviving is worth
+MAP_ENVS["iidboot"] = ("Ant-v4", "HalfCheetah-v4")
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET
 
 
