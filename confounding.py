@@ -107,6 +107,20 @@ class Confounder:
             return self.std / math.sqrt(n) if self.ma_average else self.std * math.sqrt(n)
         return self.std
 
+    def marginal_draws(self, n: int, shape: tuple, normal):
+        """n draws of u (each of ``shape``) from its stationary marginal, N(mean, marginal_std^2) a component, one
+        scalar for every component if ``shared`` (then of shape (n, 1), which broadcasts), from ``normal(size)``, a
+        standard normal source: numpy's ``rng.standard_normal`` or torch's ``randn``.
+
+        Example:
+            >>> normal = np.random.default_rng(0).standard_normal
+            >>> Confounder("iid", mean=1.0, std=0.0).marginal_draws(2, (3,), normal).tolist()
+            [[1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]
+            >>> Confounder("iid", shared=True).marginal_draws(2, (3,), normal).shape
+            (2, 1)
+        """
+        return self.mean + self.marginal_std * normal((n, 1) if self.shared else (n, *shape))
+
 
 class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds a hidden confounder to the agent's action: the environment receives ``a~_t = a_t + u_t``.
@@ -250,8 +264,7 @@ def mean_noise_cost(env: gym.Env, confounder: Confounder, draws: int = 50_000) -
     """
     space = env.action_space
     rng = np.random.default_rng(0)
-    u = rng.normal(confounder.mean, confounder.marginal_std, size=(draws, 1) if confounder.shared else (draws, *space.shape))
-    u = np.broadcast_to(u, (draws, *space.shape))
+    u = np.broadcast_to(confounder.marginal_draws(draws, space.shape, rng.standard_normal), (draws, *space.shape))
     if confounder.clip:
         u = np.clip(u, space.low, space.high)
     cost = env.unwrapped.control_cost

@@ -373,8 +373,7 @@ if __name__ == "__main__":
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
     iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
         args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
-    if args.bootstrap_noise:  # the noise's law and the bounds the env clips a + u to
-        u_shape = (args.batch_size, 1 if confounder.shared else act_dim)
+    if args.bootstrap_noise:  # the bounds the env clips a + u to
         bounds = [None if b is None else torch.as_tensor(b, dtype=torch.float32, device=device)
                   for b in confounding.executed_bounds(args.env_id, confounder, envs.single_action_space)]
 
@@ -457,8 +456,8 @@ if __name__ == "__main__":
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values, model_error = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
                 torch.randn(args.batch_size, act_dim, device=device), bf16, (args.model_loss, state_dim),
-                (confounder.mean + confounder.std * torch.randn(u_shape, device=device), *bounds)
-                if args.bootstrap_noise else ())
+                (confounder.marginal_draws(args.batch_size, (act_dim,), lambda size: torch.randn(size, device=device)),
+                 *bounds) if args.bootstrap_noise else ())
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(
