@@ -121,6 +121,28 @@ class Confounder:
         """
         return self.mean + self.marginal_std * normal((n, 1) if self.shared else (n, *shape))
 
+    def next_draws(self, u, normal):
+        """Draws of the next step's noise given each row of u, this step's (n rows), as ``ConfoundedAction`` draws
+        it, from ``normal(size)`` as in ``marginal_draws``: ``iid``, a fresh draw from the marginal; ``ar1``, mu +
+        rho (u - mu) + sigma sqrt(1 - rho^2) eps; ``episodic``, u itself (the bias holds for the episode, and an
+        episode cut by its time limit would have gone on with it). Other kinds are not Markov in u alone.
+
+        Example:
+            >>> normal = np.random.default_rng(0).standard_normal
+            >>> Confounder("ar1", mean=1.0, std=0.0, rho=0.5).next_draws(np.array([[3.0, -1.0]]), normal).tolist()
+            [[2.0, 0.0]]
+            >>> Confounder("episodic").next_draws(np.array([[0.3]]), normal).tolist()
+            [[0.3]]
+        """
+        if self.kind == "iid":
+            return self.marginal_draws(len(u), tuple(u.shape[1:]), normal)
+        if self.kind == "ar1":
+            eps = normal((len(u), 1) if self.shared else tuple(u.shape))
+            return self.mean + self.rho * (u - self.mean) + self.std * math.sqrt(1.0 - self.rho**2) * eps
+        if self.kind == "episodic":
+            return u
+        raise ValueError(f"the next noise given this one is drawn for iid, ar1 and episodic, not {self.kind}")
+
 
 class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds a hidden confounder to the agent's action: the environment receives ``a~_t = a_t + u_t``.
@@ -544,9 +566,16 @@ def executed_actions(actions: np.ndarray, infos: dict) -> np.ndarray:
         >>> executed_actions(np.array([[0.1], [0.2]]), infos).tolist()
         [[0.5], [-0.25]]
     """
-    out = np.array(actions, dtype=np.float32, copy=True)
+    return step_infos(infos, "executed_action", actions)
+
+
+def step_infos(infos: dict, key: str, default: np.ndarray) -> np.ndarray:
+    """Each env's ``info[key]`` of this step as float32 rows, from ``infos["final_info"]`` for an env that ended and
+    was reset in it (SAME_STEP autoreset: ``infos`` then holds its reset's info), ``default``'s row where an env
+    reports none; ``key="u"`` with zeros gives the noise each env added (``ConfoundedAction``)."""
+    out = np.array(default, dtype=np.float32, copy=True)
     for source in (infos, infos.get("final_info", {})):
-        if "executed_action" in source:
-            mask = np.asarray(source["_executed_action"], dtype=bool)
-            out[mask] = source["executed_action"][mask]
+        if key in source:
+            mask = np.asarray(source[f"_{key}"], dtype=bool)
+            out[mask] = source[key][mask]
     return out

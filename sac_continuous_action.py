@@ -79,9 +79,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     oracle on a simulator, exact where the actuator's output is measured: docs/dosac.md, "Where the bias lives"); or iv, an
     estimate of a + u with u hidden, the agent's own exploration draws as instruments (instruments.py)"""
     bootstrap_noise: bool = False
-    """--critic-action executed under iid noise: bootstrap from Q(s', pi(s') + u'), u' a fresh draw of the noise
-    (clipped as the env clips a + u), so that the critic values the future as executed under the noise; off, it
-    bootstraps at the noise-free pi(s') as SAC's target does (docs/results.md, Ant)"""
+    """--critic-action executed under iid, ar1 or episodic noise: bootstrap from Q(s', pi(s') + u'), u' a draw of
+    the next step's noise given this one's (confounding.Confounder.next_draws; clipped as the env clips a + u), so
+    that the critic values the future as executed under the noise; off, it bootstraps at the noise-free pi(s') as
+    SAC's target does (docs/results.md, Ant)"""
     iv_lags: int = 0
     """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""
     iv_frequency: int = 1000
@@ -172,19 +173,22 @@ class Actor(nn.Module):
 class ReplayBuffer:
     """Transitions in preallocated arrays; uniform sampling from the buffer's own seeded generator."""
 
-    def __init__(self, size, obs_dim, act_dim, device, seed):
+    def __init__(self, size, obs_dim, act_dim, device, seed, u_dim=0):
         self.size, self.device, self.pos, self.full = size, device, 0, False
         self.obs = np.zeros((size, obs_dim), dtype=np.float32)
         self.next_obs = np.zeros((size, obs_dim), dtype=np.float32)
         self.actions = np.zeros((size, act_dim), dtype=np.float32)
         self.rewards = np.zeros((size, 1), dtype=np.float32)
         self.dones = np.zeros((size, 1), dtype=np.float32)
+        self.u = np.zeros((size, u_dim), dtype=np.float32)  # --bootstrap-noise: each step's noise (info["u"])
         self.rng = np.random.default_rng(seed)
 
-    def add(self, obs, next_obs, actions, rewards, dones):
+    def add(self, obs, next_obs, actions, rewards, dones, u=None):
         for i in range(len(obs)):  # one row per env
             self.obs[self.pos], self.next_obs[self.pos], self.actions[self.pos] = obs[i], next_obs[i], actions[i]
             self.rewards[self.pos], self.dones[self.pos] = rewards[i], dones[i]
+            if u is not None:
+                self.u[self.pos] = u[i]
             self.pos = (self.pos + 1) % self.size
             self.full = self.full or self.pos == 0
 
@@ -201,8 +205,8 @@ class ReplayBuffer:
 
     def sample(self, batch_size):
         idx = self.rng.integers(0, self.size if self.full else self.pos, size=batch_size)
-        return [torch.from_numpy(a[idx]).to(self.device) for a in (self.obs, self.actions, self.next_obs,
-                                                                  self.dones, self.rewards)]
+        arrays = (self.obs, self.actions, self.next_obs, self.dones, self.rewards) + ((self.u,) if self.u.size else ())
+        return [torch.from_numpy(a[idx]).to(self.device) for a in arrays]  # with u last where it is kept
 
 
 def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_actions, b_next_obs, b_dones,
@@ -220,7 +224,7 @@ def critic_loss(actor, qf1, qf2, qf1_target, qf2_target, alpha, gamma, b_obs, b_
         qf1_a_values, qf2_a_values, model_error = qf1(b_obs, b_actions), qf2(b_obs, b_actions), None
     with torch.no_grad():
         next_state_actions, next_state_log_pi, _ = actor.get_action(b_next_obs, eps)
-        if next_u is not None:  # the next action as the env would execute it under a fresh draw of the noise
+        if next_u is not None:  # the next action as the env would execute it under a draw of the next noise
             next_state_actions = next_state_actions + next_u
             if low is not None:
                 next_state_actions = torch.clamp(next_state_actions, low, high)
@@ -302,10 +306,11 @@ def final_observations(next_obs, infos):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    iid_oracle = args.critic_action == "executed" and args.confounder == "iid" and args.env_id != confounding.LQ_ID
-    experiment.check_args(args, require=[(not args.bootstrap_noise or iid_oracle, (
-        "--bootstrap-noise needs --critic-action executed and --confounder iid on a wrapped env (a fresh draw of u "
-        "is the next step's noise only when u is iid)"))])
+    markov_oracle = args.critic_action == "executed" and args.confounder in ("iid", "ar1", "episodic") and (
+        args.env_id != confounding.LQ_ID)
+    experiment.check_args(args, require=[(not args.bootstrap_noise or markov_oracle, (
+        "--bootstrap-noise needs --critic-action executed and --confounder iid, ar1 or episodic on a wrapped env "
+        "(the noises whose next draw depends on this step's u alone)"))])
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
@@ -370,7 +375,7 @@ if __name__ == "__main__":
     if args.compile:
         critic_loss, actor_loss_fn = torch.compile(critic_loss), torch.compile(actor_loss_fn)
 
-    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed)
+    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed, act_dim if args.bootstrap_noise else 0)
     iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
         args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
     if args.bootstrap_noise:  # the bounds the env clips a + u to
@@ -434,7 +439,8 @@ if __name__ == "__main__":
         real_next_obs = final_observations(next_obs, infos)
         # the critics learn from the nominal action, or from the executed a + u with --critic-action executed
         critic_actions = confounding.executed_actions(actions, infos) if args.critic_action == "executed" else actions
-        rb.add(obs, real_next_obs, critic_actions, rewards, terminations)
+        rb.add(obs, real_next_obs, critic_actions, rewards, terminations,
+               confounding.step_infos(infos, "u", np.zeros_like(actions)) if args.bootstrap_noise else None)
         if iv is not None:  # --critic-action iv: this step's 2SLS moments, its exploration draws the instruments
             draws = eps.cpu().numpy() if global_step >= args.learning_starts else (  # random: the action in [-1, 1]
                 actions - actor.action_bias.cpu().numpy()) / actor.action_scale.cpu().numpy()
@@ -450,14 +456,14 @@ if __name__ == "__main__":
             learning_start_time = learning_start_time or (time.time(), global_step)
             update_start = time.time()
             data = rb.sample(args.batch_size)
-            b_obs = data[0]
+            b_obs, b_u = data[0], data.pop() if args.bootstrap_noise else None
             if iv is not None:  # the critics learn from the estimated executed action
                 nominal, data[1] = data[1], iv.executed(data[0], data[1], data[2])
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values, model_error = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
                 torch.randn(args.batch_size, act_dim, device=device), bf16, (args.model_loss, state_dim),
-                (confounder.marginal_draws(args.batch_size, (act_dim,), lambda size: torch.randn(size, device=device)),
-                 *bounds) if args.bootstrap_noise else ())
+                (confounder.next_draws(b_u, lambda size: torch.randn(size, device=device)), *bounds)
+                if args.bootstrap_noise else ())
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(

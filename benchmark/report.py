@@ -473,26 +473,31 @@ def refund_rows(get):
     return rows
 
 
-# cell setting with --bootstrap-noise: the same setting without it (the oracle's only)
-BOOTS = {"iidboot": "iid", "iidmeanboot": "iidmean"}
+# cell setting with --bootstrap-noise: the same setting without it (the oracle's only) and the row's label
+BOOTS = {"iidboot": ("iid", "iid, executed (the env's own)"), "iidmeanboot": ("iidmean", "iid, mean refunded"),
+         "ar1boot": ("ar1", "ar1, executed (the env's own)")}
 
 
 def boot_rows(get):
     """What --bootstrap-noise does to the oracle (iidboot_oracle on the env's own cost, iidmeanboot_oracle with the
-    noise's mean cost refunded), per evaluation: each against the oracle without it on the same cost, and, where
-    all four cells are there, the interaction: the effect with the mean cost paid less the effect with it refunded
-    (``did`` over the four cells)."""
+    noise's mean cost refunded, ar1boot_oracle under AR(1) on the env's own cost), per evaluation: each against the
+    oracle without it under the same noise and cost, and, where the four cells are there, two interactions (``did``
+    over the four cells): the effect with the mean cost paid less the effect with it refunded, and the effect under
+    AR(1) less the effect under iid (which the map's difference-in-differences takes to be 0)."""
     rows = []
     for n in ("clean", "confounded"):
-        pairs = [(get(f"{boot}_oracle"), get(f"{plain}_oracle")) for boot, plain in BOOTS.items()]
-        for (cell, ref), cost in zip(pairs, ("executed (the env's own)", "mean refunded")):
+        pairs = {boot: (get(f"{boot}_oracle"), get(f"{plain}_oracle")) for boot, (plain, _) in BOOTS.items()}
+        for boot, (cell, ref) in pairs.items():
             if cell and ref:
-                rows.append(pair_row(cost, n, cell, ref, n, "the noisy bootstrap raises it",
+                rows.append(pair_row(BOOTS[boot][1], n, cell, ref, n, "the noisy bootstrap raises it",
                                      "the noisy bootstrap lowers it"))
-        if all(cell and ref for cell, ref in pairs):
-            (paid, paid_ref), (refunded, refunded_ref) = pairs
-            rows.append(contrast_row("paid less refunded", n, paid_ref, paid, refunded_ref, refunded,
-                                     "it lowers less with the mean paid", "it lowers more with the mean paid"))
+        for first, second, name, above, below in (
+                ("iidboot", "iidmeanboot", "paid less refunded", "it lowers less with the mean paid",
+                 "it lowers more with the mean paid"),
+                ("ar1boot", "iidboot", "AR(1) less iid", "it lowers less under AR(1)", "it lowers more under AR(1)")):
+            (a, b), (c, d) = pairs[first], pairs[second]
+            if a and b and c and d:
+                rows.append(contrast_row(name, n, b, a, d, c, above, below))
     return rows
 
 
@@ -512,13 +517,15 @@ REFUND_HOW = ("Each the mean over seeds of its runs' mean evaluation return, eve
               "interval (over the two cells, or the four for the lead); detectable: the smallest difference these "
               "seeds would detect (5% test, 80% power).")
 BOOT_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every evaluation on the env's own reward: the "
-            "oracle (SAC with --critic-action executed) trained under iid noise (std 0.5) with --bootstrap-noise, its "
-            "target at clip(pi(s') + u') for a fresh draw u' of the noise, against the same oracle bootstrapping at "
-            "pi(s'), on the env's own control cost (cells iidboot_oracle, iid_oracle) and with the noise's mean cost "
-            "refunded (--confounder-ctrl-cost mean: iidmeanboot_oracle, iidmean_oracle). The row 'paid less "
-            "refunded' gives the noisy bootstrap's effect on each cost and their difference. 95% Welch t interval; "
-            "detectable: the smallest difference these seeds would detect (5% test, 80% power).")
-BOOT_COLUMNS = ["control cost", "evaluation", "seeds", "noisy bootstrap", "noise-free bootstrap",
+            "oracle (SAC with --critic-action executed) trained under the noise (std 0.5) with --bootstrap-noise, its "
+            "target at clip(pi(s') + u') for u' a draw of the next step's noise given this step's (a fresh draw under "
+            "iid), against the same oracle bootstrapping at pi(s'): under iid noise on the env's own control cost "
+            "(cells iidboot_oracle, iid_oracle) and with the noise's mean cost refunded (--confounder-ctrl-cost mean: "
+            "iidmeanboot_oracle, iidmean_oracle), and under AR(1) rho 0.95 (ar1boot_oracle, ar1_oracle). The row "
+            "'paid less refunded' gives the noisy bootstrap's effect on each cost and their difference, 'AR(1) less "
+            "iid' its effect under each noise and theirs. 95% Welch t interval; detectable: the smallest difference "
+            "these seeds would detect (5% test, 80% power).")
+BOOT_COLUMNS = ["noise, control cost", "evaluation", "seeds", "noisy bootstrap", "noise-free bootstrap",
                 "difference [95% CI]", "detectable", ""]
 REFUND_COLUMNS = ["refund", "method", "evaluation", "seeds (refunded/env's cost)", "refunded", "env's cost",
                   "difference [95% CI]", "detectable", ""]
@@ -567,6 +574,10 @@ def map_markdown(table_cells, reps=REPS):
                               for n in ("clean", "confounded")]
             if c != "iid" and sac_iid is not None and oracle_iid is not None:
                 pairs += [did_row(c, n, sac, oracle, sac_iid, oracle_iid, "oracle") for n in ("clean", "confounded")]
+            boot, boot_iid = get(f"{c}boot_oracle"), get("iidboot_oracle")  # both oracles bootstrapping under the noise
+            if c != "iid" and sac_iid is not None and boot and boot_iid:
+                pairs += [did_row(f"{c}, noisy bootstrap", n, sac, boot, sac_iid, boot_iid, "oracle")
+                          for n in ("clean", "confounded")]
         if pairs:
             lines += section(f"{e}: the effect of confounding (difference-in-differences)",
                              "gap = oracle (SAC with --critic-action executed) minus SAC, " + DID_HOW + " The gap under "
@@ -702,7 +713,7 @@ PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_m
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
-SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmeanboot|iidmean|iidexpected|iidboot|iid|ar1|episodic|none)_(.+)$")
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmeanboot|iidmean|iidexpected|iidboot|iid|ar1boot|ar1|episodic|none)_(.+)$")
 
 
 def split_label(label):

@@ -115,7 +115,8 @@ MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1"
                    "iidmean": ["--confounder", "iid", "--confounder-ctrl-cost", "mean"],
                    "iidexpected": ["--confounder", "iid", "--confounder-ctrl-cost", "expected"],
                    "iidboot": ["--confounder", "iid", "--bootstrap-noise"],
-                   "iidmeanboot": ["--confounder", "iid", "--confounder-ctrl-cost", "mean", "--bootstrap-noise"]}
+                   "iidmeanboot": ["--confounder", "iid", "--confounder-ctrl-cost", "mean", "--bootstrap-noise"],
+                   "ar1boot": ["--confounder", "ar1", "--confounder-rho", "0.95", "--bootstrap-noise"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
@@ -130,11 +131,13 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # randomness u adds to its reward, for the oracle (whose critic does not see a) with randomness its view lacked
 # iidboot, iidmeanboot: the oracle bootstrapping at pi(s') plus a fresh draw of the noise (--bootstrap-noise), on the
 # env's own cost and with its mean refunded: does the noise-free bootstrap shield the oracle from the mean cost?
+# ar1boot: the same under AR(1), its next noise drawn given this step's u: is the shielding the same under both noises,
+# as the map's difference-in-differences assumes?
 MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
             "iidmean": ("sac", "oracle"), "iidexpected": ("sac", "oracle"), "iidboot": ("oracle",),
-            "iidmeanboot": ("oracle",)}  # only some methods
+            "iidmeanboot": ("oracle",), "ar1boot": ("oracle",)}  # only some methods
 # on some envs only; every other confounder on each of --env-ids
-MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected", "iidmeanboot")}
+MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected", "iidmeanboot", "ar1boot")}
 # iidboot also on HalfCheetah-v4, the control: without termination the mean cost cannot change what surviving is worth
 MAP_ENVS["iidboot"] = ("Ant-v4", "HalfCheetah-v4")
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET

@@ -518,13 +518,15 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 41 runs, 0 already done, 41 to run"  # Reacher's 33, 6 refunded, 2 noisy bootstraps
+    assert ant[0] == "mujoco-map: 42 runs, 0 already done, 42 to run"  # Reacher's 33, 6 refunded, 3 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
         == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
             "iidrefund_oracle", "iidrefund_sac"]
     boot = [line for line in ant[1:] if "--bootstrap-noise" in line]
-    assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == ["iidboot_oracle", "iidmeanboot_oracle"]
-    assert all("--critic-action executed" in line and "--confounder iid" in line for line in boot)
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == ["ar1boot_oracle", "iidboot_oracle",
+                                                                                "iidmeanboot_oracle"]
+    assert all("--critic-action executed" in line for line in boot)
+    assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in boot if "ar1boot_oracle" in line)
     assert "--confounder-ctrl-cost mean" in next(line for line in boot if "iidmeanboot_oracle" in line)
     cheetah = sweep("--experiment", "mujoco-map", "--env-ids", "HalfCheetah-v4", "--cells", "iidboot_oracle",
                     "iidmeanboot_oracle", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
@@ -692,9 +694,11 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
 
 
 def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
-    """Test the report's --bootstrap-noise section: each noisy-bootstrap oracle cell against the oracle on the same
-    control cost (Welch's interval of the difference, its verdict), the interaction only where all four cells are
-    there, as (paid effect) - (refunded effect), and no section without the noisy cells."""
+    """Test the report's --bootstrap-noise section: each noisy-bootstrap oracle cell against the oracle under the
+    same noise and control cost (Welch's interval of the difference, its verdict), each interaction only where its
+    four cells are there, as (paid effect) - (refunded effect) and (AR(1) effect) - (iid effect), the map's
+    difference-in-differences with both oracles bootstrapping under the noise, and no section without the noisy
+    cells."""
     from scipy import stats
 
     rng = np.random.default_rng(3)
@@ -704,24 +708,40 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
 
     def rows(table):
         return [line for line in report_py.map_markdown(table, reps=50)
-                if line.startswith(("| executed (the env's own) |", "| mean refunded |", "| paid less refunded |"))]
+                if line.startswith(("| iid, ", "| ar1, ", "| paid less refunded |", "| AR(1) less iid |"))]
 
     one = rows(cells)
     ci = stats.ttest_ind(boot, oracle, equal_var=False).confidence_interval()
     d = boot.mean() - oracle.mean()
-    assert one[0] == (f"| executed (the env's own) | clean | 4/5 | {boot.mean():.2f} | {oracle.mean():.2f} | "
+    assert one[0] == (f"| iid, executed (the env's own) | clean | 4/5 | {boot.mean():.2f} | {oracle.mean():.2f} | "
                       f"{d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] | "
                       f"{report_py.did(oracle, boot, oracle, boot, 0.0)[3]:.2f} | the noisy bootstrap lowers it |")
-    assert len(one) == 2 and one[1].startswith("| executed (the env's own) | confounded |")
+    assert len(one) == 2 and one[1].startswith("| iid, executed (the env's own) | confounded |")
     full = rows({**cells, ("iidmean_oracle", "Ant-v4"): map_cell(mean_oracle),
                  ("iidmeanboot_oracle", "Ant-v4"): map_cell(mean_boot)})
-    assert len(full) == 6
+    assert len(full) == 6 and not any(line.startswith(("| ar1, ", "| AR(1) less iid |")) for line in full)
     d, lo, hi, mde = report_py.did(oracle, boot, mean_oracle, mean_boot)
     assert d == pytest.approx((boot.mean() - oracle.mean()) - (mean_boot.mean() - mean_oracle.mean())) and hi < 0
     assert full[2] == (f"| paid less refunded | clean | 5/4/4/4 | {boot.mean() - oracle.mean():+.2f} | "
                        f"{mean_boot.mean() - mean_oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
                        "it lowers more with the mean paid |")
-    assert full[1].startswith("| mean refunded | clean | 4/4 |") and full[1].endswith("| not resolved |")
+    assert full[1].startswith("| iid, mean refunded | clean | 4/4 |") and full[1].endswith("| not resolved |")
+    ar1_oracle, ar1_boot = rng.normal(770.0, 20.0, 3), rng.normal(700.0, 20.0, 3)
+    sac, ar1_sac = rng.normal(94.0, 20.0, 5), rng.normal(103.0, 20.0, 3)
+    ar1 = {**cells, ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("ar1boot_oracle", "Ant-v4"): map_cell(ar1_boot)}
+    both = rows(ar1)
+    assert both[1].startswith("| ar1, executed (the env's own) | clean | 3/3 |")
+    d, lo, hi, mde = report_py.did(ar1_oracle, ar1_boot, oracle, boot)
+    assert both[2] == (f"| AR(1) less iid | clean | 3/3/5/4 | {ar1_boot.mean() - ar1_oracle.mean():+.2f} | "
+                       f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
+                       "it lowers less under AR(1) |") and lo > 0
+    lines = report_py.map_markdown({**ar1, ("iid_sac", "Ant-v4"): map_cell(sac),
+                                    ("ar1_sac", "Ant-v4"): map_cell(ar1_sac)}, reps=50)
+    d, lo, hi, mde = report_py.did(ar1_sac, ar1_boot, sac, boot)
+    assert sum(line.startswith("| ar1, noisy bootstrap | ") for line in lines) == 2
+    assert next(line for line in lines if line.startswith("| ar1, noisy bootstrap | clean |")) == (
+        f"| ar1, noisy bootstrap | clean | 3/3, iid 5/4 | {ar1_boot.mean() - ar1_sac.mean():+.2f} | "
+        f"{boot.mean() - sac.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | oracle gains more |")
     assert rows({("iid_oracle", "Ant-v4"): map_cell(oracle)}) == []
 
 

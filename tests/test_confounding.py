@@ -67,6 +67,26 @@ def test_ar1_lag1_autocorrelation_and_marginal():
         assert abs(r - 0.8) < 0.02
 
 
+@pytest.mark.parametrize("kw", [{"kind": "iid"}, {"kind": "ar1", "rho": 0.8}, {"kind": "ar1", "rho": 0.8, "shared": True},
+                                {"kind": "episodic"}])
+def test_next_draws_follow_the_wrappers_step_from_u_to_the_next_u(kw):
+    """Test that Confounder.next_draws, given each u the wrapper added, draws the next u with the wrapper's own law:
+    the same mean, std and correlation with u a component (within an episode), one scalar a row where shared."""
+    kw = {"mean": 0.5, "std": 1.0, **kw}
+    u, ep = collect_u(40000, episode_length=1000, **kw)
+    same = ep[1:] == ep[:-1]
+    now, env_next = u[:-1][same], u[1:][same]
+    drawn = confounding.Confounder(**kw).next_draws(now, np.random.default_rng(1).standard_normal)
+    assert drawn.shape == now.shape or drawn.shape == (len(now), 1)
+    for d in range(2):
+        for stat in (np.mean, np.std, lambda x, d=d: np.corrcoef(now[:, d], x)[0, 1]):
+            assert abs(stat(np.broadcast_to(drawn, now.shape)[:, d]) - stat(env_next[:, d])) < 0.03, (d, stat)
+    assert np.all(np.broadcast_to(drawn, now.shape)[:, 0] == np.broadcast_to(drawn, now.shape)[:, 1]) == bool(
+        kw.get("shared"))
+    with pytest.raises(ValueError, match="not ma"):
+        confounding.Confounder("ma", horizon=2).next_draws(now, np.random.default_rng(1).standard_normal)
+
+
 def test_ar1_restarts_at_reset():
     """Test that ar1 is redrawn at reset: the first u of an episode does not carry over the last one."""
     u, ep = collect_u(40000, kind="ar1", std=1.0, rho=0.95, episode_length=10)

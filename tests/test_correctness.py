@@ -330,14 +330,50 @@ def test_bootstrap_noise_targets_the_next_action_as_executed_under_a_fresh_draw(
     assert not torch.allclose(unclipped[1], past[1])  # no bounds (an unclipped confounder): the sum as it is
 
 
-def test_bootstrap_noise_run_draws_the_next_noise(workdir):
+BOOT_FLAGS = ["--env-id", "Hopper-v4", "--learning-starts", "200", "--batch-size", "32", "--confounder-std", "0.5",
+              "--critic-action", "executed", "--eval-frequency", "0", "--eval-episodes", "1"]
+
+
+@pytest.mark.parametrize("confounder", ["iid", "ar1"])
+def test_bootstrap_noise_run_draws_the_next_noise(confounder, workdir):
     """Test that an oracle run with --bootstrap-noise trains (under the env's clipping, on Hopper) to other numbers
     than the same run without it, and repeats its own numbers: the draws of u' come from the run's seeded stream."""
-    flags = ["sac_continuous_action.py", "--env-id", "Hopper-v4", "--total-timesteps", "400", "--learning-starts",
-             "200", "--batch-size", "32", "--confounder-std", "0.5", "--critic-action", "executed",
-             "--eval-frequency", "0", "--eval-episodes", "1"]
+    flags = ["sac_continuous_action.py", *BOOT_FLAGS, "--total-timesteps", "400", "--confounder", confounder]
     returns = {}
     for name, extra in (("plain", []), ("noisy", ["--bootstrap-noise"]), ("again", ["--bootstrap-noise"])):
-        run_script(*flags, *extra, "--run-name", name, cwd=workdir)
-        returns[name] = read_summary(workdir, name)["eval"]["clean"]["returns"]
+        run_script(*flags, *extra, "--run-name", f"{name}_{confounder}", cwd=workdir)
+        returns[name] = read_summary(workdir, f"{name}_{confounder}")["eval"]["clean"]["returns"]
     assert returns["noisy"] == returns["again"] != returns["plain"]
+
+
+def test_bootstrap_noise_draws_the_next_noise_from_the_stored_one(workdir):
+    """Test that under AR(1) --bootstrap-noise draws u' from the u stored with each row: at std 0 and mean 0.3 every
+    u is 0.3, and so is mu + rho (u - mu), so the run repeats the iid one at std 0 to the last digit (each draws one
+    standard normal a component and an update); from zeros or the executed action it would read other values."""
+    returns = []
+    for confounder in ("iid", "ar1"):
+        run_script("sac_continuous_action.py", *BOOT_FLAGS, "--total-timesteps", "400", "--confounder", confounder,
+                   "--confounder-std", "0", "--confounder-mean", "0.3", "--confounder-rho", "0.95",
+                   "--bootstrap-noise", "--run-name", f"still_{confounder}", cwd=workdir)
+        returns.append(read_summary(workdir, f"still_{confounder}")["eval"]["clean"]["returns"])
+    assert returns[0] == returns[1]
+
+
+def test_bootstrap_noise_keeps_each_steps_noise_in_the_buffer(workdir):
+    """Test that an AR(1) oracle run with --bootstrap-noise keeps in its replay buffer (and so in its checkpoint)
+    the u the env added at each step, the u its next noise is drawn from: within an episode (no termination
+    between two rows) consecutive rows correlate as rho 0.95 does, where the nominal or executed actions of the
+    random first steps, or zeros, would not."""
+    from test_checkpoint import interrupt
+
+    args = [*BOOT_FLAGS, "--total-timesteps", "3000", "--confounder", "ar1", "--confounder-rho", "0.95",
+            "--bootstrap-noise", "--checkpoint-frequency", "300"]
+    rc, err = interrupt("sac_continuous_action.py", args, "kept_u", workdir)
+    assert rc == 75, err
+    arrays = torch.load(workdir / "runs/kept_u/checkpoint.pt", weights_only=False)["state"]["objects"]["rb"]["arrays"]
+    u, dones = arrays["u"].numpy(), arrays["dones"].numpy()[:, 0]
+    assert u.shape == (len(dones), 3) and len(dones) >= 300
+    within = dones[:-1] == 0
+    for d in range(3):
+        assert np.corrcoef(u[:-1, d][within], u[1:, d][within])[0, 1] > 0.85
+        assert 0.25 < u[:, d].std() < 0.75  # the marginal std 0.5, from few episodes' worth of draws

@@ -140,8 +140,8 @@ PRECISION = ("sac_continuous_action.py", "dosac_continuous_action.py", "td3_cont
 CASES += [(script, ["--precision", "fp16"], "--precision must be one of fp32, bf16, auto") for script in PRECISION]
 CASES += [(script, ["--model-loss", "-1"], "--model-loss must be >= 0")
           for script in ("sac_continuous_action.py", "dosac_continuous_action.py")]
-CASES += [("sac_continuous_action.py", flags, "--bootstrap-noise needs --critic-action executed and --confounder iid")
-          for flags in (["--bootstrap-noise"], ["--bootstrap-noise", "--critic-action", "executed", "--confounder", "ar1"],
+CASES += [("sac_continuous_action.py", flags, "--bootstrap-noise needs --critic-action executed and --confounder iid, ar1")
+          for flags in (["--bootstrap-noise"], ["--bootstrap-noise", "--critic-action", "executed", "--confounder", "ma"],
                         ["--bootstrap-noise", "--critic-action", "executed", "--env-id", "ConfoundedLQ-v0",
                          "--total-timesteps", "300", "--learning-starts", "100"])]  # a budget: were it accepted, it ends
 CASES += [(script, ["--history", "1", "--history-pad", "mirror"], "--history-pad must be one of zero, reset")
