@@ -598,7 +598,7 @@ def map_markdown(table_cells, reps=REPS):
             lines += section(f"{e}: what the noise's own control cost does, against the same cells with it refunded",
                              REFUND_HOW, REFUND_COLUMNS, refunds)
         if boots := boot_rows(get):
-            lines += section(f"{e}: the oracle bootstrapping at its next action under a fresh draw of the noise",
+            lines += section(f"{e}: the oracle bootstrapping at its next action under a draw of the next noise",
                              BOOT_HOW, BOOT_COLUMNS, boots)
         if rows:
             lines += section(f"{e}: each method against SAC and the oracle under the same confounder",
