@@ -50,6 +50,7 @@ __all__ = [
 ]
 
 KINDS = ("none", "iid", "ar1", "episodic", "ma", "replace")
+MARKOV_KINDS = ("iid", "ar1", "episodic")  # the kinds whose next u depends on this step's u alone (next_draws)
 """Confounder kinds: ``none`` clean; ``iid`` the paper's; ``ar1``, ``episodic`` and ``ma`` carry memory (a backdoor
 path opens); ``replace`` is Tessler et al.'s action-robustness perturbation, a control, not a confounder."""
 
@@ -141,7 +142,7 @@ class Confounder:
             return self.mean + self.rho * (u - self.mean) + self.std * math.sqrt(1.0 - self.rho**2) * eps
         if self.kind == "episodic":
             return u
-        raise ValueError(f"the next noise given this one is drawn for iid, ar1 and episodic, not {self.kind}")
+        raise ValueError(f"the next noise given this one is drawn for {', '.join(MARKOV_KINDS)}, not {self.kind}")
 
 
 class ConfoundedAction(gym.Wrapper, gym.utils.RecordConstructorArgs):

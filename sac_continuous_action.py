@@ -306,11 +306,11 @@ def final_observations(next_obs, infos):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    markov_oracle = args.critic_action == "executed" and args.confounder in ("iid", "ar1", "episodic") and (
+    markov_oracle = args.critic_action == "executed" and args.confounder in confounding.MARKOV_KINDS and (
         args.env_id != confounding.LQ_ID)
     experiment.check_args(args, require=[(not args.bootstrap_noise or markov_oracle, (
-        "--bootstrap-noise needs --critic-action executed and --confounder iid, ar1 or episodic on a wrapped env "
-        "(the noises whose next draw depends on this step's u alone)"))])
+        f"--bootstrap-noise needs --critic-action executed and --confounder {', '.join(confounding.MARKOV_KINDS)} on "
+        "a wrapped env (the noises whose next draw depends on this step's u alone)"))])
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
