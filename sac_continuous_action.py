@@ -83,6 +83,9 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     the next step's noise given this one's (confounding.Confounder.next_draws; clipped as the env clips a + u), so
     that the critic values the future as executed under the noise; off, it bootstraps at the noise-free pi(s') as
     SAC's target does (docs/results.md, Ant)"""
+    bootstrap_marginal: bool = False
+    """--bootstrap-noise: draw u' from the noise's stationary marginal (Confounder.marginal_draws), not given this
+    step's u: a control under ar1 or episodic noise for what the draw's dependence on u does (under iid the same)"""
     iv_lags: int = 0
     """--critic-action iv: the earlier draws d_{t-1} .. d_{t-L} among the instruments (0: ceil(obs_dim/act_dim) + 1)"""
     iv_frequency: int = 1000
@@ -310,7 +313,8 @@ if __name__ == "__main__":
         args.env_id != confounding.LQ_ID)
     experiment.check_args(args, require=[(not args.bootstrap_noise or markov_oracle, (
         f"--bootstrap-noise needs --critic-action executed and --confounder {', '.join(confounding.MARKOV_KINDS)} on "
-        "a wrapped env (the noises whose next draw depends on this step's u alone)"))])
+        "a wrapped env (the noises whose next draw depends on this step's u alone)")),
+        (args.bootstrap_noise or not args.bootstrap_marginal, "--bootstrap-marginal needs --bootstrap-noise")])
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
@@ -378,7 +382,9 @@ if __name__ == "__main__":
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device, args.seed, act_dim if args.bootstrap_noise else 0)
     iv = instruments.ExecutedActionIV(obs_dim, act_dim, args.num_envs, args.iv_lags, *confounding.executed_bounds(
         args.env_id, confounder, envs.single_action_space), device) if args.critic_action == "iv" else None
-    if args.bootstrap_noise:  # the bounds the env clips a + u to
+    if args.bootstrap_noise:  # the bounds the env clips a + u to, and the standard normal source of u'
+        def randn(size):
+            return torch.randn(size, device=device)
         bounds = [None if b is None else torch.as_tensor(b, dtype=torch.float32, device=device)
                   for b in confounding.executed_bounds(args.env_id, confounder, envs.single_action_space)]
 
@@ -462,8 +468,8 @@ if __name__ == "__main__":
             qf_loss, qf1_loss, qf2_loss, qf1_a_values, qf2_a_values, model_error = update_critics(
                 actor, qf1, qf2, qf1_target, qf2_target, q_optimizer, alpha, args.gamma, data,
                 torch.randn(args.batch_size, act_dim, device=device), bf16, (args.model_loss, state_dim),
-                (confounder.next_draws(b_u, lambda size: torch.randn(size, device=device)), *bounds)
-                if args.bootstrap_noise else ())
+                (confounder.marginal_draws(args.batch_size, (act_dim,), randn) if args.bootstrap_marginal
+                 else confounder.next_draws(b_u, randn), *bounds) if args.bootstrap_noise else ())
 
             if iteration % args.policy_frequency == 0:  # TD 3 Delayed update support
                 for _ in range(

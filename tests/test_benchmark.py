@@ -518,15 +518,17 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 42 runs, 0 already done, 42 to run"  # Reacher's 33, 6 refunded, 3 noisy bootstraps
+    assert ant[0] == "mujoco-map: 43 runs, 0 already done, 43 to run"  # Reacher's 33, 6 refunded, 4 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
         == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
             "iidrefund_oracle", "iidrefund_sac"]
     boot = [line for line in ant[1:] if "--bootstrap-noise" in line]
-    assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == ["ar1boot_oracle", "iidboot_oracle",
-                                                                                "iidmeanboot_oracle"]
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == [
+        "ar1boot_oracle", "ar1margboot_oracle", "iidboot_oracle", "iidmeanboot_oracle"]
+    assert [line.split("--exp-name ")[1].split()[0] for line in boot if "--bootstrap-marginal" in line] == [
+        "ar1margboot_oracle"]
     assert all("--critic-action executed" in line for line in boot)
-    assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in boot if "ar1boot_oracle" in line)
+    assert all("--confounder ar1 --confounder-rho 0.95" in line for line in boot if "ar1" in line)
     assert "--confounder-ctrl-cost mean" in next(line for line in boot if "iidmeanboot_oracle" in line)
     cheetah = sweep("--experiment", "mujoco-map", "--env-ids", "HalfCheetah-v4", "--cells", "iidboot_oracle",
                     "iidmeanboot_oracle", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
@@ -742,6 +744,14 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     assert next(line for line in lines if line.startswith("| ar1, noisy bootstrap | clean |")) == (
         f"| ar1, noisy bootstrap | clean | 3/3, iid 5/4 | {ar1_boot.mean() - ar1_sac.mean():+.2f} | "
         f"{boot.mean() - sac.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | oracle gains more |")
+    marginal = rng.normal(500.0, 20.0, 4)
+    three = rows({**ar1, ("ar1margboot_oracle", "Ant-v4"): map_cell(marginal)})
+    assert len(three) == 10 and three[2].startswith("| ar1, u' from the marginal | clean | 4/3 |")
+    ci = stats.ttest_ind(ar1_boot, marginal, equal_var=False).confidence_interval()
+    assert three[4] == (f"| ar1, u' given u against from the marginal | clean | 3/4 | {ar1_boot.mean():.2f} | "
+                        f"{marginal.mean():.2f} | {ar1_boot.mean() - marginal.mean():+.2f} [{ci.low:+.2f}, "
+                        f"{ci.high:+.2f}] | {report_py.did(marginal, ar1_boot, marginal, ar1_boot, 0.0)[3]:.2f} | "
+                        "the draw given u raises it |")
     assert rows({("iid_oracle", "Ant-v4"): map_cell(oracle)}) == []
 
 

@@ -337,13 +337,17 @@ BOOT_FLAGS = ["--env-id", "Hopper-v4", "--learning-starts", "200", "--batch-size
 @pytest.mark.parametrize("confounder", ["iid", "ar1"])
 def test_bootstrap_noise_run_draws_the_next_noise(confounder, workdir):
     """Test that an oracle run with --bootstrap-noise trains (under the env's clipping, on Hopper) to other numbers
-    than the same run without it, and repeats its own numbers: the draws of u' come from the run's seeded stream."""
+    than the same run without it, and repeats its own numbers: the draws of u' come from the run's seeded stream.
+    With --bootstrap-marginal, u' from the noise's marginal, it repeats them under iid (the same draws) and not
+    under AR(1), where the draw given u is another."""
     flags = ["sac_continuous_action.py", *BOOT_FLAGS, "--total-timesteps", "400", "--confounder", confounder]
     returns = {}
-    for name, extra in (("plain", []), ("noisy", ["--bootstrap-noise"]), ("again", ["--bootstrap-noise"])):
+    for name, extra in (("plain", []), ("noisy", ["--bootstrap-noise"]), ("again", ["--bootstrap-noise"]),
+                        ("marginal", ["--bootstrap-noise", "--bootstrap-marginal"])):
         run_script(*flags, *extra, "--run-name", f"{name}_{confounder}", cwd=workdir)
         returns[name] = read_summary(workdir, f"{name}_{confounder}")["eval"]["clean"]["returns"]
     assert returns["noisy"] == returns["again"] != returns["plain"]
+    assert (returns["marginal"] == returns["noisy"]) == (confounder == "iid") and returns["marginal"] != returns["plain"]
 
 
 def test_bootstrap_noise_draws_the_next_noise_from_the_stored_one(workdir):

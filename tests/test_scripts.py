@@ -144,6 +144,8 @@ CASES += [("sac_continuous_action.py", flags, "--bootstrap-noise needs --critic-
           for flags in (["--bootstrap-noise"], ["--bootstrap-noise", "--critic-action", "executed", "--confounder", "ma"],
                         ["--bootstrap-noise", "--critic-action", "executed", "--env-id", "ConfoundedLQ-v0",
                          "--total-timesteps", "300", "--learning-starts", "100"])]  # a budget: were it accepted, it ends
+CASES += [("sac_continuous_action.py", ["--bootstrap-marginal", "--critic-action", "executed", "--total-timesteps", "300",
+                                        "--learning-starts", "100"], "--bootstrap-marginal needs --bootstrap-noise")]
 CASES += [(script, ["--history", "1", "--history-pad", "mirror"], "--history-pad must be one of zero, reset")
           for script in ("sac_continuous_action.py", "ppo_continuous_action.py")]
 
