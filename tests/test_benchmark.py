@@ -699,8 +699,8 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     """Test the report's --bootstrap-noise section: each noisy-bootstrap oracle cell against the oracle under the
     same noise and control cost (Welch's interval of the difference, its verdict), each interaction only where its
     four cells are there, as (paid effect) - (refunded effect) and (AR(1) effect) - (iid effect), the map's
-    difference-in-differences with both oracles bootstrapping under the noise, and no section without the noisy
-    cells."""
+    difference-in-differences with both oracles bootstrapping under the noise, the AR(1) draw given u against the
+    marginal one (``--bootstrap-marginal``), and no section without the noisy cells."""
     from scipy import stats
 
     rng = np.random.default_rng(3)
