@@ -1,9 +1,11 @@
 """What an action noise costs by itself on a MuJoCo task, before any learning: the zero action sent under the
 confounder, the env's control cost of what is executed, clip(0 + u), per step, beside the healthy reward per step
-where the task pays one, the episode length and the return. It is the part of the reward the noise takes whatever
-the agent does, and what --confounder-ctrl-cost nominal refunds (docs/confounders.md). With --run, the same for a
-trained policy (sac_continuous_action.py's actor saved by --save-model, deterministic) instead of the zero action,
-over the run's own evaluation episodes (seeds, count), so that its clean return repeats the run's summary.
+where the task pays one, the rest of the reward per step (the reward less the healthy reward plus that cost: the
+forward reward on Ant, HalfCheetah, Hopper and Walker2d), the episode length and the return. The cost is the part
+of the reward the noise takes whatever the agent does, and what --confounder-ctrl-cost nominal refunds
+(docs/confounders.md). With --run, the same for a trained policy (sac_continuous_action.py's actor saved by
+--save-model, deterministic) instead of the zero action, over the run's own evaluation episodes (seeds, count), so
+that its clean return repeats the run's summary.
 
     python benchmark/noise_cost.py --env-id Ant-v4 --stds 0 0.1 0.2 0.3 0.5 1.0
     python benchmark/noise_cost.py --env-id Ant-v4 --confounder ar1 --rho 0.95 --stds 0.5
@@ -28,7 +30,8 @@ from lq_history_gains import load_policy  # noqa: E402  (a saved sac_continuous_
 
 def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
     """Means over episodes of the control cost per step of what is executed, the healthy reward per step (nan where
-    the task pays none), the episode length and the return, under ``confounder``, for ``policy`` (a batch of
+    the task pays none), the rest of the reward per step (what is neither, the forward reward on the locomotion
+    tasks), the episode length and the return, under ``confounder``, for ``policy`` (a batch of
     observations to a batch of actions, clipped to the box as the evaluation does) or the zero action."""
     env = confounding.make(env_id, confounder, seed=seed)
     base = env.unwrapped
@@ -39,22 +42,24 @@ def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
     totals = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
-        cost = healthy = ret = steps = 0.0
+        cost = healthy = rest = ret = steps = 0.0
         done = False
         while not done:
             action = zero if policy is None else np.clip(policy(obs[None])[0], low, high).astype(zero.dtype)
             obs, reward, terminated, truncated, info = env.step(action)
             executed = np.asarray(info.get("executed_action", action), dtype=env.action_space.dtype)
-            cost += base.control_cost(executed)
-            healthy += getattr(base, "healthy_reward", np.nan)
+            step_cost, step_healthy = base.control_cost(executed), getattr(base, "healthy_reward", np.nan)
+            cost += step_cost
+            healthy += step_healthy
+            rest += reward - (0.0 if np.isnan(step_healthy) else step_healthy) + step_cost
             ret += reward
             steps += 1
             done = terminated or truncated
-        totals.append((cost / steps, healthy / steps, steps, ret))
+        totals.append((cost / steps, healthy / steps, rest / steps, steps, ret))
     env.close()
-    cost, healthy, length, ret = np.mean(totals, axis=0)
-    return {"cost_per_step": float(cost), "healthy_per_step": float(healthy), "length": float(length),
-            "return": float(ret)}
+    cost, healthy, rest, length, ret = np.mean(totals, axis=0)
+    return {"cost_per_step": float(cost), "healthy_per_step": float(healthy), "rest_per_step": float(rest),
+            "length": float(length), "return": float(ret)}
 
 
 def main():
@@ -89,10 +94,11 @@ def main():
     name = f"ar1 rho {args.rho}" if args.confounder == "ar1" else args.confounder
     print(f"{args.env_id}, {what} under {name} noise, {args.episodes} episodes (reset seeds {args.seed}-"
           f"{args.seed + args.episodes - 1})\n")
-    print("| std | control cost per step | healthy reward per step | episode length | return |\n|---|---|---|---|---|")
+    print("| std | control cost per step | healthy reward per step | rest of the reward per step | episode length | "
+          "return |\n|---|---|---|---|---|---|")
     for std, r in rows:
-        print(f"| {std:g} | {r['cost_per_step']:.3f} | {r['healthy_per_step']:.3f} | {r['length']:.0f} | "
-              f"{r['return']:.1f} |")
+        print(f"| {std:g} | {r['cost_per_step']:.3f} | {r['healthy_per_step']:.3f} | {r['rest_per_step']:.3f} | "
+              f"{r['length']:.0f} | {r['return']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -821,10 +821,12 @@ def test_difference_in_differences_and_its_table(tmp_path):
 
 def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise():
     """Test that benchmark/noise_cost.py charges the env's control cost on what the zero action executes: nothing
-    without noise (Ant-v4 stands for 1000 steps, a healthy reward of 1 a step); under iid noise of std 0.1 Ant's
-    0.5 |u|^2 on 8 actuators, 4 std^2 = 0.04 a step (clipping is negligible there); at std 0.5, where clipping at 1
-    bites, 4 E[min(u^2, 1)] = 0.92; no healthy reward where the task pays none (HalfCheetah-v4); and that an env
-    without a control cost or an unknown id is one error line, its last, and a non-zero exit."""
+    without noise (Ant-v4 stands for 1000 steps, a healthy reward of 1 a step, and earns nearly nothing else); under
+    iid noise of std 0.1 Ant's 0.5 |u|^2 on 8 actuators, 4 std^2 = 0.04 a step (clipping is negligible there); at
+    std 0.5, where clipping at 1 bites, 4 E[min(u^2, 1)] = 0.92; no healthy reward where the task pays none
+    (HalfCheetah-v4); that the three parts of an episode's reward a step, healthy less cost plus the rest, add up to
+    its return over its length; and that an env without a control cost or an unknown id is one error line, its
+    last, and a non-zero exit."""
     import confounding
 
     clean = noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("none"), episodes=1)
@@ -835,6 +837,10 @@ def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise
     assert big["cost_per_step"] == pytest.approx(0.9205, abs=0.04) and big["length"] < 1000
     cheetah = noise_cost_py.noise_cost("HalfCheetah-v4", confounding.Confounder("iid", std=0.1), episodes=1)
     assert np.isnan(cheetah["healthy_per_step"]) and cheetah["cost_per_step"] == pytest.approx(0.006, abs=0.001)
+    assert abs(clean["rest_per_step"]) < 0.01 and small["rest_per_step"] != 0.0
+    for one, healthy in ((clean, 1.0), (small, 1.0), (cheetah, 0.0)):  # one episode each: the parts add up
+        parts = healthy - one["cost_per_step"] + one["rest_per_step"]
+        assert one["return"] / one["length"] == pytest.approx(parts, rel=1e-6)  # the cost of float32 actions
     for env_id in ("Reacher-v4", "Foo-v0"):
         out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--env-id", env_id,
                               "--stds", "0.5", "--episodes", "1"], capture_output=True, text=True, timeout=120)
@@ -867,7 +873,8 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     assert out.returncode == 0, out.stderr[-2000:]
     assert f"(its clean evaluation: {clean['mean']:.1f}) under iid noise, 2 episodes (reset seeds {seed}-{seed + 1})" \
         in out.stdout
-    assert f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['length']:.0f} | {ours['return']:.1f} |" in out.stdout
+    assert (f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['rest_per_step']:.3f} | {ours['length']:.0f} | "
+            f"{ours['return']:.1f} |") in out.stdout
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4", "--history",
                "1", "--eval-episodes", "1", "--eval-confounder-stds", "--save-model", "--run-name", "memory",
                cwd=tmp_path)
