@@ -475,15 +475,17 @@ def refund_rows(get):
 
 # cell setting with --bootstrap-noise: the same setting without it (the oracle's only) and the row's label
 BOOTS = {"iidboot": ("iid", "iid, executed (the env's own)"), "iidmeanboot": ("iidmean", "iid, mean refunded"),
-         "ar1boot": ("ar1", "ar1, executed (the env's own)"), "ar1margboot": ("ar1", "ar1, u' from the marginal")}
+         "ar1boot": ("ar1", "ar1, executed (the env's own)"), "ar1margboot": ("ar1", "ar1, u' from the marginal"),
+         "episodicboot": ("episodic", "episodic, executed (the env's own)")}
 
 
 def boot_rows(get):
     """What --bootstrap-noise does to the oracle (iidboot_oracle on the env's own cost, iidmeanboot_oracle with the
-    noise's mean cost refunded, ar1boot_oracle under AR(1) on the env's own cost), per evaluation: each against the
-    oracle without it under the same noise and cost, and, where the four cells are there, two interactions (``did``
-    over the four cells): the effect with the mean cost paid less the effect with it refunded, and the effect under
-    AR(1) less the effect under iid (which the map's difference-in-differences takes to be 0); and under AR(1) the
+    noise's mean cost refunded, ar1boot_oracle under AR(1) and episodicboot_oracle under the episodic bias on the
+    env's own cost), per evaluation: each against the oracle without it under the same noise and cost, and, where
+    the four cells are there, three interactions (``did`` over the four cells): the effect with the mean cost paid
+    less the effect with it refunded, and the effect under AR(1) and under the episodic bias less the effect under
+    iid (which the map's difference-in-differences takes to be 0); and under AR(1) the
     next noise drawn given u against drawn from the marginal (ar1boot_oracle against ar1margboot_oracle)."""
     rows = []
     for n in ("clean", "confounded"):
@@ -495,7 +497,9 @@ def boot_rows(get):
         for first, second, name, above, below in (
                 ("iidboot", "iidmeanboot", "paid less refunded", "it lowers less with the mean paid",
                  "it lowers more with the mean paid"),
-                ("ar1boot", "iidboot", "AR(1) less iid", "it lowers less under AR(1)", "it lowers more under AR(1)")):
+                ("ar1boot", "iidboot", "AR(1) less iid", "it lowers less under AR(1)", "it lowers more under AR(1)"),
+                ("episodicboot", "iidboot", "episodic less iid", "it lowers less under the episodic bias",
+                 "it lowers more under the episodic bias")):
             (a, b), (c, d) = pairs[first], pairs[second]
             if a and b and c and d:
                 rows.append(contrast_row(name, n, b, a, d, c, above, below))
@@ -525,10 +529,11 @@ BOOT_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every
             "target at clip(pi(s') + u') for u' a draw of the next step's noise given this step's (a fresh draw under "
             "iid), against the same oracle bootstrapping at pi(s'): under iid noise on the env's own control cost "
             "(cells iidboot_oracle, iid_oracle) and with the noise's mean cost refunded (--confounder-ctrl-cost mean: "
-            "iidmeanboot_oracle, iidmean_oracle), and under AR(1) rho 0.95 (ar1boot_oracle, ar1_oracle), also with u' "
-            "drawn from the noise's marginal as if it were iid (--bootstrap-marginal: ar1margboot_oracle). The row "
-            "'paid less refunded' gives the noisy bootstrap's effect on each cost and their difference, 'AR(1) less "
-            "iid' its effect under each noise and theirs, 'u' given u against from the marginal' the two AR(1) noisy "
+            "iidmeanboot_oracle, iidmean_oracle), under AR(1) rho 0.95 (ar1boot_oracle, ar1_oracle), also with u' "
+            "drawn from the noise's marginal as if it were iid (--bootstrap-marginal: ar1margboot_oracle), and under "
+            "the episodic bias, u' = u (episodicboot_oracle, episodic_oracle). The row 'paid less refunded' gives the "
+            "noisy bootstrap's effect on each cost and their difference, 'AR(1) less iid' and 'episodic less iid' its "
+            "effect under each noise and theirs, 'u' given u against from the marginal' the two AR(1) noisy "
             "bootstraps (ar1boot_oracle, ar1margboot_oracle). 95% Welch t interval; detectable: the smallest "
             "difference these seeds would detect (5% test, 80% power).")
 BOOT_COLUMNS = ["noise, control cost", "evaluation", "seeds", "noisy bootstrap", "noise-free bootstrap",
@@ -719,7 +724,7 @@ PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_m
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
-SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmeanboot|iidmean|iidexpected|iidboot|iid|ar1margboot|ar1boot|ar1|episodic|none)_(.+)$")
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmeanboot|iidmean|iidexpected|iidboot|iid|ar1margboot|ar1boot|ar1|episodicboot|episodic|none)_(.+)$")
 
 
 def split_label(label):

@@ -518,18 +518,19 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 43 runs, 0 already done, 43 to run"  # Reacher's 33, 6 refunded, 4 noisy bootstraps
+    assert ant[0] == "mujoco-map: 44 runs, 0 already done, 44 to run"  # Reacher's 33, 6 refunded, 5 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
         == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
             "iidrefund_oracle", "iidrefund_sac"]
     boot = [line for line in ant[1:] if "--bootstrap-noise" in line]
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == [
-        "ar1boot_oracle", "ar1margboot_oracle", "iidboot_oracle", "iidmeanboot_oracle"]
+        "ar1boot_oracle", "ar1margboot_oracle", "episodicboot_oracle", "iidboot_oracle", "iidmeanboot_oracle"]
     assert [line.split("--exp-name ")[1].split()[0] for line in boot if "--bootstrap-marginal" in line] == [
         "ar1margboot_oracle"]
     assert all("--critic-action executed" in line for line in boot)
     assert all("--confounder ar1 --confounder-rho 0.95" in line for line in boot if "ar1" in line)
     assert "--confounder-ctrl-cost mean" in next(line for line in boot if "iidmeanboot_oracle" in line)
+    assert "--confounder episodic --bootstrap-noise " in next(line for line in boot if "episodicboot_oracle" in line)
     cheetah = sweep("--experiment", "mujoco-map", "--env-ids", "HalfCheetah-v4", "--cells", "iidboot_oracle",
                     "iidmeanboot_oracle", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert cheetah[0] == "mujoco-map: 1 runs, 0 already done, 1 to run" and "--exp-name iidboot_oracle " in cheetah[1]
@@ -698,9 +699,10 @@ def test_refund_rows_compare_each_refunded_cell_with_its_own_on_the_envs_cost():
 def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     """Test the report's --bootstrap-noise section: each noisy-bootstrap oracle cell against the oracle under the
     same noise and control cost (Welch's interval of the difference, its verdict), each interaction only where its
-    four cells are there, as (paid effect) - (refunded effect) and (AR(1) effect) - (iid effect), the map's
-    difference-in-differences with both oracles bootstrapping under the noise, the AR(1) draw given u against the
-    marginal one (``--bootstrap-marginal``), and no section without the noisy cells."""
+    four cells are there, as (paid effect) - (refunded effect), (AR(1) effect) - (iid effect) and (episodic effect)
+    - (iid effect), the map's difference-in-differences with both oracles bootstrapping under the noise (under AR(1)
+    and the episodic bias, u' = u), the AR(1) draw given u against the marginal one (``--bootstrap-marginal``), and
+    no section without the noisy cells."""
     from scipy import stats
 
     rng = np.random.default_rng(3)
@@ -710,7 +712,8 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
 
     def rows(table):
         return [line for line in report_py.map_markdown(table, reps=50)
-                if line.startswith(("| iid, ", "| ar1, ", "| paid less refunded |", "| AR(1) less iid |"))]
+                if line.startswith(("| iid, ", "| ar1, ", "| episodic, executed", "| paid less refunded |",
+                                    "| AR(1) less iid |", "| episodic less iid |"))]
 
     one = rows(cells)
     ci = stats.ttest_ind(boot, oracle, equal_var=False).confidence_interval()
@@ -752,6 +755,21 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
                         f"{marginal.mean():.2f} | {ar1_boot.mean() - marginal.mean():+.2f} [{ci.low:+.2f}, "
                         f"{ci.high:+.2f}] | {report_py.did(marginal, ar1_boot, marginal, ar1_boot, 0.0)[3]:.2f} | "
                         "the draw given u raises it |")
+    episodic_oracle, episodic_boot, episodic_sac = (rng.normal(mu, 20.0, 3) for mu in (345.0, 100.0, 581.0))
+    episodic = {**ar1, ("episodic_oracle", "Ant-v4"): map_cell(episodic_oracle),
+                ("episodicboot_oracle", "Ant-v4"): map_cell(episodic_boot)}
+    four = rows(episodic)
+    assert len(four) == 10 and four[2].startswith("| episodic, executed (the env's own) | clean | 3/3 |")
+    d, lo, hi, mde = report_py.did(episodic_oracle, episodic_boot, oracle, boot)
+    assert four[4] == (f"| episodic less iid | clean | 3/3/5/4 | {episodic_boot.mean() - episodic_oracle.mean():+.2f} | "
+                       f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
+                       "it lowers less under the episodic bias |") and lo > 0
+    lines = report_py.map_markdown({**episodic, ("iid_sac", "Ant-v4"): map_cell(sac),
+                                    ("episodic_sac", "Ant-v4"): map_cell(episodic_sac)}, reps=50)
+    d, lo, hi, mde = report_py.did(episodic_sac, episodic_boot, sac, boot)
+    assert next(line for line in lines if line.startswith("| episodic, noisy bootstrap | clean |")) == (
+        f"| episodic, noisy bootstrap | clean | 3/3, iid 5/4 | {episodic_boot.mean() - episodic_sac.mean():+.2f} | "
+        f"{boot.mean() - sac.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | SAC gains more |") and hi < 0
     assert rows({("iid_oracle", "Ant-v4"): map_cell(oracle)}) == []
 
 
@@ -806,6 +824,7 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert row.endswith("(no interval) | n/a | a cell with one seed: a pilot, not resolved |")
 
     assert report_py.split_label("episodic_sac_h4") == ("episodic", "sac_h4")
+    assert report_py.split_label("episodicboot_oracle") == ("episodicboot", "oracle")
     assert report_py.split_label("rho0.8_g0.9_dosac_buffer") == ("rho0.8_g0.9", "dosac_buffer")
     assert report_py.split_label("sac_paper_hp") == (None, "sac_paper_hp")
     assert report_py.method_color("iid_oracle") == report_py.method_color("rho0.5_g0_sac_qexec")  # one colour
