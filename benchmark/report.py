@@ -495,11 +495,11 @@ def boot_rows(get):
                 rows.append(pair_row(BOOTS[boot][1], n, cell, ref, n, "the noisy bootstrap raises it",
                                      "the noisy bootstrap lowers it"))
         for first, second, name, above, below in (
-                ("iidboot", "iidmeanboot", "paid less refunded", "it lowers less with the mean paid",
-                 "it lowers more with the mean paid"),
-                ("ar1boot", "iidboot", "AR(1) less iid", "it lowers less under AR(1)", "it lowers more under AR(1)"),
-                ("episodicboot", "iidboot", "episodic less iid", "it lowers less under the episodic bias",
-                 "it lowers more under the episodic bias")):
+                ("iidboot", "iidmeanboot", "paid less refunded", "it does better with the mean paid",
+                 "it does worse with the mean paid"),
+                ("ar1boot", "iidboot", "AR(1) less iid", "it does better under AR(1)", "it does worse under AR(1)"),
+                ("episodicboot", "iidboot", "episodic less iid", "it does better under the episodic bias",
+                 "it does worse under the episodic bias")):
             (a, b), (c, d) = pairs[first], pairs[second]
             if a and b and c and d:
                 rows.append(contrast_row(name, n, b, a, d, c, above, below))

@@ -729,7 +729,7 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     assert d == pytest.approx((boot.mean() - oracle.mean()) - (mean_boot.mean() - mean_oracle.mean())) and hi < 0
     assert full[2] == (f"| paid less refunded | clean | 5/4/4/4 | {boot.mean() - oracle.mean():+.2f} | "
                        f"{mean_boot.mean() - mean_oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
-                       "it lowers more with the mean paid |")
+                       "it does worse with the mean paid |")
     assert full[1].startswith("| iid, mean refunded | clean | 4/4 |") and full[1].endswith("| not resolved |")
     ar1_oracle, ar1_boot = rng.normal(770.0, 20.0, 3), rng.normal(700.0, 20.0, 3)
     sac, ar1_sac = rng.normal(94.0, 20.0, 5), rng.normal(103.0, 20.0, 3)
@@ -739,7 +739,7 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     d, lo, hi, mde = report_py.did(ar1_oracle, ar1_boot, oracle, boot)
     assert both[2] == (f"| AR(1) less iid | clean | 3/3/5/4 | {ar1_boot.mean() - ar1_oracle.mean():+.2f} | "
                        f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
-                       "it lowers less under AR(1) |") and lo > 0
+                       "it does better under AR(1) |") and lo > 0
     lines = report_py.map_markdown({**ar1, ("iid_sac", "Ant-v4"): map_cell(sac),
                                     ("ar1_sac", "Ant-v4"): map_cell(ar1_sac)}, reps=50)
     d, lo, hi, mde = report_py.did(ar1_sac, ar1_boot, sac, boot)
@@ -763,7 +763,7 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     d, lo, hi, mde = report_py.did(episodic_oracle, episodic_boot, oracle, boot)
     assert four[4] == (f"| episodic less iid | clean | 3/3/5/4 | {episodic_boot.mean() - episodic_oracle.mean():+.2f} | "
                        f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
-                       "it lowers less under the episodic bias |") and lo > 0
+                       "it does better under the episodic bias |") and lo > 0
     lines = report_py.map_markdown({**episodic, ("iid_sac", "Ant-v4"): map_cell(sac),
                                     ("episodic_sac", "Ant-v4"): map_cell(episodic_sac)}, reps=50)
     d, lo, hi, mde = report_py.did(episodic_sac, episodic_boot, sac, boot)
