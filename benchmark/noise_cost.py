@@ -3,7 +3,8 @@ confounder, the env's control cost of what is executed, clip(0 + u), per step, b
 where the task pays one, the rest of the reward per step (the reward less the healthy reward plus that cost: the
 forward reward on Ant, HalfCheetah, Hopper and Walker2d), the episode length and the return. The cost is the part
 of the reward the noise takes whatever the agent does, and what --confounder-ctrl-cost nominal refunds
-(docs/confounders.md). With --run, the same for a trained policy (sac_continuous_action.py's actor saved by
+(docs/confounders.md). The lean is the share of the noise that the agent's action cancels, -sum(a . u) / sum(u . u)
+over an episode's steps: 0 for an action that ignores u (the zero action), 1 for one that sends -u. With --run, the same for a trained policy (sac_continuous_action.py's actor saved by
 --save-model, deterministic) instead of the zero action, over the run's own evaluation episodes (seeds, count), so
 that its clean return repeats the run's summary.
 
@@ -31,7 +32,7 @@ from lq_history_gains import load_policy  # noqa: E402  (a saved sac_continuous_
 def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
     """Means over episodes of the control cost per step of what is executed, the healthy reward per step (nan where
     the task pays none), the rest of the reward per step (what is neither, the forward reward on the locomotion
-    tasks), the episode length and the return, under ``confounder``, for ``policy`` (a batch of
+    tasks), the lean (-sum(a . u) / sum(u . u), nan without noise), the episode length and the return, under ``confounder``, for ``policy`` (a batch of
     observations to a batch of actions, clipped to the box as the evaluation does) or the zero action."""
     env = confounding.make(env_id, confounder, seed=seed)
     base = env.unwrapped
@@ -42,12 +43,14 @@ def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
     totals = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
-        cost = healthy = rest = ret = steps = 0.0
+        cost = healthy = rest = ret = steps = au = uu = 0.0
         done = False
         while not done:
             action = zero if policy is None else np.clip(policy(obs[None])[0], low, high).astype(zero.dtype)
             obs, reward, terminated, truncated, info = env.step(action)
             executed = np.asarray(info.get("executed_action", action), dtype=env.action_space.dtype)
+            u = np.asarray(info.get("u", np.zeros_like(action)), dtype=np.float64)  # the noise added in this step
+            au, uu = au + float(action @ u), uu + float(u @ u)
             step_cost, step_healthy = base.control_cost(executed), getattr(base, "healthy_reward", np.nan)
             cost += step_cost
             healthy += step_healthy
@@ -55,11 +58,11 @@ def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
             ret += reward
             steps += 1
             done = terminated or truncated
-        totals.append((cost / steps, healthy / steps, rest / steps, steps, ret))
+        totals.append((cost / steps, healthy / steps, rest / steps, -au / uu if uu > 0 else np.nan, steps, ret))
     env.close()
-    cost, healthy, rest, length, ret = np.mean(totals, axis=0)
+    cost, healthy, rest, lean, length, ret = np.mean(totals, axis=0)
     return {"cost_per_step": float(cost), "healthy_per_step": float(healthy), "rest_per_step": float(rest),
-            "length": float(length), "return": float(ret)}
+            "lean": float(lean), "length": float(length), "return": float(ret)}
 
 
 def main():
@@ -94,11 +97,11 @@ def main():
     name = f"ar1 rho {args.rho}" if args.confounder == "ar1" else args.confounder
     print(f"{args.env_id}, {what} under {name} noise, {args.episodes} episodes (reset seeds {args.seed}-"
           f"{args.seed + args.episodes - 1})\n")
-    print("| std | control cost per step | healthy reward per step | rest of the reward per step | episode length | "
-          "return |\n|---|---|---|---|---|---|")
+    print("| std | control cost per step | healthy reward per step | rest of the reward per step | lean | episode "
+          "length | return |\n|---|---|---|---|---|---|---|")
     for std, r in rows:
         print(f"| {std:g} | {r['cost_per_step']:.3f} | {r['healthy_per_step']:.3f} | {r['rest_per_step']:.3f} | "
-              f"{r['length']:.0f} | {r['return']:.1f} |")
+              f"{r['lean']:.3f} | {r['length']:.0f} | {r['return']:.1f} |")
 
 
 if __name__ == "__main__":

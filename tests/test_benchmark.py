@@ -868,6 +868,25 @@ def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise
         assert [line for line in lines if line.startswith("noise_cost.py: ")] == lines[-1:], (env_id, lines)
 
 
+def test_noise_cost_lean_is_the_share_of_the_noise_the_action_cancels(monkeypatch):
+    """Test that benchmark/noise_cost.py's lean is -sum(a . u) / sum(u . u): under the episodic bias (std 0.3, so
+    -u stays inside the box), 1 for a policy that sends -u (read off the env's wrapper, which no agent can), 0.5 for
+    one that sends -u / 2 and -1 for one that sends u, 0 for the zero action, nan without noise."""
+    import confounding
+
+    made, real = [], confounding.make
+    monkeypatch.setattr(noise_cost_py.confounding, "make", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+
+    def sends(share):
+        return lambda obs: -share * np.asarray(made[-1].get_wrapper_attr("u"))[None]
+
+    bias = confounding.Confounder("episodic", std=0.3)
+    leans = [noise_cost_py.noise_cost("Ant-v4", bias, episodes=2, policy=sends(k))["lean"] for k in (1.0, 0.5, -1.0)]
+    assert leans == pytest.approx([1.0, 0.5, -1.0], abs=1e-6)
+    assert noise_cost_py.noise_cost("Ant-v4", bias, episodes=2)["lean"] == 0.0
+    assert np.isnan(noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("none"), episodes=1)["lean"])
+
+
 def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path):
     """Test that benchmark/noise_cost.py --run measures a saved SAC actor (trained with the noise's control cost
     refunded) over the run's own evaluation episodes: its clean return there is the run's clean evaluation, the
@@ -892,7 +911,7 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     assert out.returncode == 0, out.stderr[-2000:]
     assert f"(its clean evaluation: {clean['mean']:.1f}) under iid noise, 2 episodes (reset seeds {seed}-{seed + 1})" \
         in out.stdout
-    assert (f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['rest_per_step']:.3f} | {ours['length']:.0f} | "
+    assert (f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['rest_per_step']:.3f} | nan | {ours['length']:.0f} | "
             f"{ours['return']:.1f} |") in out.stdout
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4", "--history",
                "1", "--eval-episodes", "1", "--eval-confounder-stds", "--save-model", "--run-name", "memory",
