@@ -4,9 +4,10 @@ where the task pays one, the rest of the reward per step (the reward less the he
 forward reward on Ant, HalfCheetah, Hopper and Walker2d), the episode length and the return. The cost is the part
 of the reward the noise takes whatever the agent does, and what --confounder-ctrl-cost nominal refunds
 (docs/confounders.md). The lean is the share of the noise that the agent's action cancels, -sum(a . u) / sum(u . u)
-over an episode's steps: 0 for an action that ignores u (the zero action), 1 for one that sends -u. With --run, the same for a trained policy (sac_continuous_action.py's actor saved by
---save-model, deterministic) instead of the zero action, over the run's own evaluation episodes (seeds, count), so
-that its clean return repeats the run's summary.
+over an episode's steps: 0 for an action that ignores u (the zero action), 1 for one that sends -u. With --run, the
+same for a trained policy (sac_continuous_action.py's actor saved by --save-model, deterministic) instead of the
+zero action, over the run's own evaluation episodes (seeds, count), so that its clean return repeats the run's
+summary.
 
     python benchmark/noise_cost.py --env-id Ant-v4 --stds 0 0.1 0.2 0.3 0.5 1.0
     python benchmark/noise_cost.py --env-id Ant-v4 --confounder ar1 --rho 0.95 --stds 0.5
@@ -32,8 +33,9 @@ from lq_history_gains import load_policy  # noqa: E402  (a saved sac_continuous_
 def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
     """Means over episodes of the control cost per step of what is executed, the healthy reward per step (nan where
     the task pays none), the rest of the reward per step (what is neither, the forward reward on the locomotion
-    tasks), the lean (-sum(a . u) / sum(u . u), nan without noise), the episode length and the return, under ``confounder``, for ``policy`` (a batch of
-    observations to a batch of actions, clipped to the box as the evaluation does) or the zero action."""
+    tasks), the lean (-sum(a . u) / sum(u . u), nan without noise), the episode length and the return, under
+    ``confounder``, for ``policy`` (a batch of observations to a batch of actions, clipped to the box as the
+    evaluation does) or the zero action."""
     env = confounding.make(env_id, confounder, seed=seed)
     base = env.unwrapped
     if not callable(getattr(base, "control_cost", None)):
