@@ -476,7 +476,8 @@ def refund_rows(get):
 # cell setting with --bootstrap-noise: the same setting without it (the oracle's only) and the row's label
 BOOTS = {"iidboot": ("iid", "iid, executed (the env's own)"), "iidmeanboot": ("iidmean", "iid, mean refunded"),
          "ar1boot": ("ar1", "ar1, executed (the env's own)"), "ar1margboot": ("ar1", "ar1, u' from the marginal"),
-         "episodicboot": ("episodic", "episodic, executed (the env's own)")}
+         "episodicboot": ("episodic", "episodic, executed (the env's own)"),
+         "episodicmargboot": ("episodic", "episodic, u' from the marginal")}
 
 
 def boot_rows(get):
@@ -485,8 +486,8 @@ def boot_rows(get):
     env's own cost), per evaluation: each against the oracle without it under the same noise and cost, and, where
     the four cells are there, three interactions (``did`` over the four cells): the effect with the mean cost paid
     less the effect with it refunded, and the effect under AR(1) and under the episodic bias less the effect under
-    iid (which the map's difference-in-differences takes to be 0); and under AR(1) the
-    next noise drawn given u against drawn from the marginal (ar1boot_oracle against ar1margboot_oracle)."""
+    iid (which the map's difference-in-differences takes to be 0); and under AR(1) and the episodic bias the
+    next noise drawn given u against drawn from the marginal ({c}boot_oracle against {c}margboot_oracle)."""
     rows = []
     for n in ("clean", "confounded"):
         pairs = {boot: (get(f"{boot}_oracle"), get(f"{plain}_oracle")) for boot, (plain, _) in BOOTS.items()}
@@ -503,9 +504,10 @@ def boot_rows(get):
             (a, b), (c, d) = pairs[first], pairs[second]
             if a and b and c and d:
                 rows.append(contrast_row(name, n, b, a, d, c, above, below))
-        if (given := pairs["ar1boot"][0]) and (marginal := pairs["ar1margboot"][0]):
-            rows.append(pair_row("ar1, u' given u against from the marginal", n, given, marginal, n,
-                                 "the draw given u raises it", "the draw given u lowers it"))
+        for c in ("ar1", "episodic"):
+            if (given := pairs[f"{c}boot"][0]) and (marginal := pairs[f"{c}margboot"][0]):
+                rows.append(pair_row(f"{c}, u' given u against from the marginal", n, given, marginal, n,
+                                     "the draw given u raises it", "the draw given u lowers it"))
     return rows
 
 
@@ -531,11 +533,12 @@ BOOT_HOW = ("Each the mean over seeds of its runs' mean evaluation return, every
             "(cells iidboot_oracle, iid_oracle) and with the noise's mean cost refunded (--confounder-ctrl-cost mean: "
             "iidmeanboot_oracle, iidmean_oracle), under AR(1) rho 0.95 (ar1boot_oracle, ar1_oracle), also with u' "
             "drawn from the noise's marginal as if it were iid (--bootstrap-marginal: ar1margboot_oracle), and under "
-            "the episodic bias, u' = u (episodicboot_oracle, episodic_oracle). The row 'paid less refunded' gives the "
-            "noisy bootstrap's effect on each cost and their difference, 'AR(1) less iid' and 'episodic less iid' its "
-            "effect under each noise and theirs, 'u' given u against from the marginal' the two AR(1) noisy "
-            "bootstraps (ar1boot_oracle, ar1margboot_oracle). 95% Welch t interval; detectable: the smallest "
-            "difference these seeds would detect (5% test, 80% power).")
+            "the episodic bias, u' = u (episodicboot_oracle, episodic_oracle), also with u' from the marginal "
+            "(episodicmargboot_oracle). The row 'paid less refunded' gives the noisy bootstrap's effect on each cost "
+            "and their difference, 'AR(1) less iid' and 'episodic less iid' its effect under each noise and theirs, "
+            "'u' given u against from the marginal' the two noisy bootstraps under each memory noise (ar1boot_oracle "
+            "and ar1margboot_oracle, episodicboot_oracle and episodicmargboot_oracle). 95% Welch t interval; "
+            "detectable: the smallest difference these seeds would detect (5% test, 80% power).")
 BOOT_COLUMNS = ["noise, control cost", "evaluation", "seeds", "noisy bootstrap", "noise-free bootstrap",
                 "difference [95% CI]", "detectable", ""]
 REFUND_COLUMNS = ["refund", "method", "evaluation", "seeds (refunded/env's cost)", "refunded", "env's cost",
@@ -724,7 +727,7 @@ PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_m
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
-SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmeanboot|iidmean|iidexpected|iidboot|iid|ar1margboot|ar1boot|ar1|episodicboot|episodic|none)_(.+)$")
+SETTING = re.compile(r"^((?:rho[\d.]+|episodic)_g[\d.]+|iidinnov|iidrefund|iidmeanboot|iidmean|iidexpected|iidboot|iid|ar1margboot|ar1boot|ar1|episodicmargboot|episodicboot|episodic|none)_(.+)$")
 
 
 def split_label(label):

@@ -119,7 +119,8 @@ MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1"
                    "ar1boot": ["--confounder", "ar1", "--confounder-rho", "0.95", "--bootstrap-noise"],
                    "ar1margboot": ["--confounder", "ar1", "--confounder-rho", "0.95", "--bootstrap-noise",
                                    "--bootstrap-marginal"],
-                   "episodicboot": ["--confounder", "episodic", "--bootstrap-noise"]}
+                   "episodicboot": ["--confounder", "episodic", "--bootstrap-noise"],
+                   "episodicmargboot": ["--confounder", "episodic", "--bootstrap-noise", "--bootstrap-marginal"]}
 # iidinnov: iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), the part of u that no past
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
@@ -139,14 +140,15 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # ar1margboot: the same with u' from the noise's marginal, as if it were iid: is what ar1boot gains under the noise
 # its draw's dependence on this step's u?
 # episodicboot: the same under the episodic bias, where the next noise is this one (u' = u): does the draw given u
-# keep the oracle's return under the bias, where the noise persists longest?
+# keep the oracle's return under the bias, where the noise persists longest? episodicmargboot: its control, u' from
+# the marginal
 MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
             "iidmean": ("sac", "oracle"), "iidexpected": ("sac", "oracle"), "iidboot": ("oracle",),
             "iidmeanboot": ("oracle",), "ar1boot": ("oracle",), "ar1margboot": ("oracle",),
-            "episodicboot": ("oracle",)}  # only some methods
+            "episodicboot": ("oracle",), "episodicmargboot": ("oracle",)}  # only some methods
 # on some envs only; every other confounder on each of --env-ids
 MAP_ENVS = {c: ("Ant-v4",) for c in ("iidrefund", "iidmean", "iidexpected", "iidmeanboot", "ar1boot", "ar1margboot",
-                                          "episodicboot")}
+                                          "episodicboot", "episodicmargboot")}
 # iidboot also on HalfCheetah-v4, the control: without termination the mean cost cannot change what surviving is worth
 MAP_ENVS["iidboot"] = ("Ant-v4", "HalfCheetah-v4")
 MAP_BUDGETS = {"Reacher-v4": 20_000}  # quiet and fast; every other env MUJOCO_BUDGET

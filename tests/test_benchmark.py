@@ -518,15 +518,16 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 44 runs, 0 already done, 44 to run"  # Reacher's 33, 6 refunded, 5 noisy bootstraps
+    assert ant[0] == "mujoco-map: 45 runs, 0 already done, 45 to run"  # Reacher's 33, 6 refunded, 6 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
         == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
             "iidrefund_oracle", "iidrefund_sac"]
     boot = [line for line in ant[1:] if "--bootstrap-noise" in line]
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot) == [
-        "ar1boot_oracle", "ar1margboot_oracle", "episodicboot_oracle", "iidboot_oracle", "iidmeanboot_oracle"]
-    assert [line.split("--exp-name ")[1].split()[0] for line in boot if "--bootstrap-marginal" in line] == [
-        "ar1margboot_oracle"]
+        "ar1boot_oracle", "ar1margboot_oracle", "episodicboot_oracle", "episodicmargboot_oracle", "iidboot_oracle",
+        "iidmeanboot_oracle"]
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in boot if "--bootstrap-marginal" in line) == [
+        "ar1margboot_oracle", "episodicmargboot_oracle"]
     assert all("--critic-action executed" in line for line in boot)
     assert all("--confounder ar1 --confounder-rho 0.95" in line for line in boot if "ar1" in line)
     assert "--confounder-ctrl-cost mean" in next(line for line in boot if "iidmeanboot_oracle" in line)
@@ -712,8 +713,8 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
 
     def rows(table):
         return [line for line in report_py.map_markdown(table, reps=50)
-                if line.startswith(("| iid, ", "| ar1, ", "| episodic, executed", "| paid less refunded |",
-                                    "| AR(1) less iid |", "| episodic less iid |"))]
+                if line.startswith(("| iid, ", "| ar1, ", "| episodic, executed", "| episodic, u' ",
+                                    "| paid less refunded |", "| AR(1) less iid |", "| episodic less iid |"))]
 
     one = rows(cells)
     ci = stats.ttest_ind(boot, oracle, equal_var=False).confidence_interval()
@@ -761,7 +762,8 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     four = rows(episodic)
     assert len(four) == 10 and four[2].startswith("| episodic, executed (the env's own) | clean | 3/3 |")
     d, lo, hi, mde = report_py.did(episodic_oracle, episodic_boot, oracle, boot)
-    assert four[4] == (f"| episodic less iid | clean | 3/3/5/4 | {episodic_boot.mean() - episodic_oracle.mean():+.2f} | "
+    assert four[4] == (f"| episodic less iid | clean | 3/3/5/4 | "
+                       f"{episodic_boot.mean() - episodic_oracle.mean():+.2f} | "
                        f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
                        "it does better under the episodic bias |") and lo > 0
     lines = report_py.map_markdown({**episodic, ("iid_sac", "Ant-v4"): map_cell(sac),
@@ -770,6 +772,16 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
     assert next(line for line in lines if line.startswith("| episodic, noisy bootstrap | clean |")) == (
         f"| episodic, noisy bootstrap | clean | 3/3, iid 5/4 | {episodic_boot.mean() - episodic_sac.mean():+.2f} | "
         f"{boot.mean() - sac.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | SAC gains more |") and hi < 0
+    episodic_marginal = rng.normal(10.0, 20.0, 2)
+    five = rows({**episodic, ("episodicmargboot_oracle", "Ant-v4"): map_cell(episodic_marginal)})
+    assert len(five) == 14 and five[3].startswith("| episodic, u' from the marginal | clean | 2/3 |")
+    ci = stats.ttest_ind(episodic_boot, episodic_marginal, equal_var=False).confidence_interval()
+    assert five[6] == (f"| episodic, u' given u against from the marginal | clean | 3/2 | "
+                       f"{episodic_boot.mean():.2f} | {episodic_marginal.mean():.2f} | "
+                       f"{episodic_boot.mean() - episodic_marginal.mean():+.2f} "
+                       f"[{ci.low:+.2f}, {ci.high:+.2f}] | "
+                       f"{report_py.did(episodic_marginal, episodic_boot, episodic_marginal, episodic_boot, 0)[3]:.2f} "
+                       "| the draw given u raises it |")
     assert rows({("iid_oracle", "Ant-v4"): map_cell(oracle)}) == []
 
 
@@ -825,6 +837,7 @@ def test_difference_in_differences_and_its_table(tmp_path):
 
     assert report_py.split_label("episodic_sac_h4") == ("episodic", "sac_h4")
     assert report_py.split_label("episodicboot_oracle") == ("episodicboot", "oracle")
+    assert report_py.split_label("episodicmargboot_oracle") == ("episodicmargboot", "oracle")
     assert report_py.split_label("rho0.8_g0.9_dosac_buffer") == ("rho0.8_g0.9", "dosac_buffer")
     assert report_py.split_label("sac_paper_hp") == (None, "sac_paper_hp")
     assert report_py.method_color("iid_oracle") == report_py.method_color("rho0.5_g0_sac_qexec")  # one colour
