@@ -716,72 +716,62 @@ def test_bootstrap_noise_rows_against_the_oracle_on_the_same_cost():
                 if line.startswith(("| iid, ", "| ar1, ", "| episodic, executed", "| episodic, u' ",
                                     "| paid less refunded |", "| AR(1) less iid |", "| episodic less iid |"))]
 
+    def pair(label, seeds, cell, ref, verdict):  # one cell against another, clean, as the report writes it
+        ci = stats.ttest_ind(cell, ref, equal_var=False).confidence_interval()
+        return (f"| {label} | clean | {seeds} | {cell.mean():.2f} | {ref.mean():.2f} | {cell.mean() - ref.mean():+.2f} "
+                f"[{ci.low:+.2f}, {ci.high:+.2f}] | {report_py.did(ref, cell, ref, cell, 0.0)[3]:.2f} | {verdict} |")
+
+    def contrast(label, seeds, cell, ref, cell2, ref2, verdict):  # (cell - ref) - (cell2 - ref2), clean, its interval
+        d, lo, hi, mde = report_py.did(ref, cell, ref2, cell2)
+        assert d == pytest.approx((cell.mean() - ref.mean()) - (cell2.mean() - ref2.mean()))
+        return (f"| {label} | clean | {seeds} | {cell.mean() - ref.mean():+.2f} | {cell2.mean() - ref2.mean():+.2f} | "
+                f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | {verdict} |"), lo, hi
+
     one = rows(cells)
-    ci = stats.ttest_ind(boot, oracle, equal_var=False).confidence_interval()
-    d = boot.mean() - oracle.mean()
-    assert one[0] == (f"| iid, executed (the env's own) | clean | 4/5 | {boot.mean():.2f} | {oracle.mean():.2f} | "
-                      f"{d:+.2f} [{ci.low:+.2f}, {ci.high:+.2f}] | "
-                      f"{report_py.did(oracle, boot, oracle, boot, 0.0)[3]:.2f} | the noisy bootstrap lowers it |")
+    assert one[0] == pair("iid, executed (the env's own)", "4/5", boot, oracle, "the noisy bootstrap lowers it")
     assert len(one) == 2 and one[1].startswith("| iid, executed (the env's own) | confounded |")
     full = rows({**cells, ("iidmean_oracle", "Ant-v4"): map_cell(mean_oracle),
                  ("iidmeanboot_oracle", "Ant-v4"): map_cell(mean_boot)})
     assert len(full) == 6 and not any(line.startswith(("| ar1, ", "| AR(1) less iid |")) for line in full)
-    d, lo, hi, mde = report_py.did(oracle, boot, mean_oracle, mean_boot)
-    assert d == pytest.approx((boot.mean() - oracle.mean()) - (mean_boot.mean() - mean_oracle.mean())) and hi < 0
-    assert full[2] == (f"| paid less refunded | clean | 5/4/4/4 | {boot.mean() - oracle.mean():+.2f} | "
-                       f"{mean_boot.mean() - mean_oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
-                       "it does worse with the mean paid |")
+    row, lo, hi = contrast("paid less refunded", "5/4/4/4", boot, oracle, mean_boot, mean_oracle,
+                           "it does worse with the mean paid")
+    assert full[2] == row and hi < 0
     assert full[1].startswith("| iid, mean refunded | clean | 4/4 |") and full[1].endswith("| not resolved |")
     ar1_oracle, ar1_boot = rng.normal(770.0, 20.0, 3), rng.normal(700.0, 20.0, 3)
     sac, ar1_sac = rng.normal(94.0, 20.0, 5), rng.normal(103.0, 20.0, 3)
     ar1 = {**cells, ("ar1_oracle", "Ant-v4"): map_cell(ar1_oracle), ("ar1boot_oracle", "Ant-v4"): map_cell(ar1_boot)}
     both = rows(ar1)
     assert both[1].startswith("| ar1, executed (the env's own) | clean | 3/3 |")
-    d, lo, hi, mde = report_py.did(ar1_oracle, ar1_boot, oracle, boot)
-    assert both[2] == (f"| AR(1) less iid | clean | 3/3/5/4 | {ar1_boot.mean() - ar1_oracle.mean():+.2f} | "
-                       f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
-                       "it does better under AR(1) |") and lo > 0
+    row, lo, hi = contrast("AR(1) less iid", "3/3/5/4", ar1_boot, ar1_oracle, boot, oracle, "it does better under AR(1)")
+    assert both[2] == row and lo > 0
     lines = report_py.map_markdown({**ar1, ("iid_sac", "Ant-v4"): map_cell(sac),
                                     ("ar1_sac", "Ant-v4"): map_cell(ar1_sac)}, reps=50)
-    d, lo, hi, mde = report_py.did(ar1_sac, ar1_boot, sac, boot)
     assert sum(line.startswith("| ar1, noisy bootstrap | ") for line in lines) == 2
-    assert next(line for line in lines if line.startswith("| ar1, noisy bootstrap | clean |")) == (
-        f"| ar1, noisy bootstrap | clean | 3/3, iid 5/4 | {ar1_boot.mean() - ar1_sac.mean():+.2f} | "
-        f"{boot.mean() - sac.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | oracle gains more |")
+    row = contrast("ar1, noisy bootstrap", "3/3, iid 5/4", ar1_boot, ar1_sac, boot, sac, "oracle gains more")[0]
+    assert next(line for line in lines if line.startswith("| ar1, noisy bootstrap | clean |")) == row
     marginal = rng.normal(500.0, 20.0, 4)
     three = rows({**ar1, ("ar1margboot_oracle", "Ant-v4"): map_cell(marginal)})
     assert len(three) == 10 and three[2].startswith("| ar1, u' from the marginal | clean | 4/3 |")
-    ci = stats.ttest_ind(ar1_boot, marginal, equal_var=False).confidence_interval()
-    assert three[4] == (f"| ar1, u' given u against from the marginal | clean | 3/4 | {ar1_boot.mean():.2f} | "
-                        f"{marginal.mean():.2f} | {ar1_boot.mean() - marginal.mean():+.2f} [{ci.low:+.2f}, "
-                        f"{ci.high:+.2f}] | {report_py.did(marginal, ar1_boot, marginal, ar1_boot, 0.0)[3]:.2f} | "
-                        "the draw given u raises it |")
+    assert three[4] == pair("ar1, u' given u against from the marginal", "3/4", ar1_boot, marginal,
+                            "the draw given u raises it")
     episodic_oracle, episodic_boot, episodic_sac = (rng.normal(mu, 20.0, 3) for mu in (345.0, 100.0, 581.0))
     episodic = {**ar1, ("episodic_oracle", "Ant-v4"): map_cell(episodic_oracle),
                 ("episodicboot_oracle", "Ant-v4"): map_cell(episodic_boot)}
     four = rows(episodic)
     assert len(four) == 10 and four[2].startswith("| episodic, executed (the env's own) | clean | 3/3 |")
-    d, lo, hi, mde = report_py.did(episodic_oracle, episodic_boot, oracle, boot)
-    assert four[4] == (f"| episodic less iid | clean | 3/3/5/4 | "
-                       f"{episodic_boot.mean() - episodic_oracle.mean():+.2f} | "
-                       f"{boot.mean() - oracle.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | "
-                       "it does better under the episodic bias |") and lo > 0
+    row, lo, hi = contrast("episodic less iid", "3/3/5/4", episodic_boot, episodic_oracle, boot, oracle,
+                           "it does better under the episodic bias")
+    assert four[4] == row and lo > 0
     lines = report_py.map_markdown({**episodic, ("iid_sac", "Ant-v4"): map_cell(sac),
                                     ("episodic_sac", "Ant-v4"): map_cell(episodic_sac)}, reps=50)
-    d, lo, hi, mde = report_py.did(episodic_sac, episodic_boot, sac, boot)
-    assert next(line for line in lines if line.startswith("| episodic, noisy bootstrap | clean |")) == (
-        f"| episodic, noisy bootstrap | clean | 3/3, iid 5/4 | {episodic_boot.mean() - episodic_sac.mean():+.2f} | "
-        f"{boot.mean() - sac.mean():+.2f} | {d:+.2f} [{lo:+.2f}, {hi:+.2f}] | {mde:.2f} | SAC gains more |") and hi < 0
+    row, lo, hi = contrast("episodic, noisy bootstrap", "3/3, iid 5/4", episodic_boot, episodic_sac, boot, sac,
+                           "SAC gains more")
+    assert next(line for line in lines if line.startswith("| episodic, noisy bootstrap | clean |")) == row and hi < 0
     episodic_marginal = rng.normal(10.0, 20.0, 2)
     five = rows({**episodic, ("episodicmargboot_oracle", "Ant-v4"): map_cell(episodic_marginal)})
     assert len(five) == 14 and five[3].startswith("| episodic, u' from the marginal | clean | 2/3 |")
-    ci = stats.ttest_ind(episodic_boot, episodic_marginal, equal_var=False).confidence_interval()
-    assert five[6] == (f"| episodic, u' given u against from the marginal | clean | 3/2 | "
-                       f"{episodic_boot.mean():.2f} | {episodic_marginal.mean():.2f} | "
-                       f"{episodic_boot.mean() - episodic_marginal.mean():+.2f} "
-                       f"[{ci.low:+.2f}, {ci.high:+.2f}] | "
-                       f"{report_py.did(episodic_marginal, episodic_boot, episodic_marginal, episodic_boot, 0)[3]:.2f} "
-                       "| the draw given u raises it |")
+    assert five[6] == pair("episodic, u' given u against from the marginal", "3/2", episodic_boot,
+                           episodic_marginal, "the draw given u raises it")
     assert rows({("iid_oracle", "Ant-v4"): map_cell(oracle)}) == []
 
 
