@@ -6,8 +6,8 @@ of the reward the noise takes whatever the agent does, and what --confounder-ctr
 (docs/confounders.md). The lean is the share of the noise that the agent's action cancels, -sum(a . u) / sum(u . u)
 over an episode's steps: 0 for an action that ignores u (the zero action), 1 for one that sends -u. With --run, the
 same for a trained policy (sac_continuous_action.py's actor saved by --save-model, deterministic) instead of the
-zero action, over the run's own evaluation episodes (seeds, count), so that its clean return repeats the run's
-summary.
+zero action, over the run's own evaluation episodes (seeds, count) and with its --history (the last transitions
+it chose, as in its evaluation), so that its clean return repeats the run's summary.
 
     python benchmark/noise_cost.py --env-id Ant-v4 --stds 0 0.1 0.2 0.3 0.5 1.0
     python benchmark/noise_cost.py --env-id Ant-v4 --confounder ar1 --rho 0.95 --stds 0.5
@@ -30,13 +30,14 @@ import experiment  # noqa: E402
 from lq_history_gains import load_policy  # noqa: E402  (a saved sac_continuous_action.py actor, on any env)
 
 
-def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None) -> dict:
+def noise_cost(env_id, confounder, episodes=5, seed=1000, policy=None, history=0, history_pad="zero") -> dict:
     """Means over episodes of the control cost per step of what is executed, the healthy reward per step (nan where
     the task pays none), the rest of the reward per step (what is neither, the forward reward on the locomotion
     tasks), the lean (-sum(a . u) / sum(u . u), nan without noise), the episode length and the return, under
     ``confounder``, for ``policy`` (a batch of observations to a batch of actions, clipped to the box as the
-    evaluation does) or the zero action."""
-    env = confounding.make(env_id, confounder, seed=seed)
+    evaluation does) or the zero action; a policy trained with ``history`` sees its past as in its evaluation
+    (the wrapper records the nominal action, outside the confounder, so ``u`` is still the confounder's)."""
+    env = confounding.make(env_id, confounder, seed=seed, history=history, history_pad=history_pad)
     base = env.unwrapped
     if not callable(getattr(base, "control_cost", None)):
         raise ValueError(f"{env_id} has no control_cost(action) method to measure")
@@ -81,19 +82,18 @@ def main():
     args = p.parse_args()
     if args.episodes < 1:
         sys.exit("noise_cost.py: --episodes must be >= 1")
-    rows, policy, what = [], None, "the zero action"
+    rows, policy, what, past = [], None, "the zero action", {}
     try:
         if args.run:
             policy, summary = load_policy(args.run)
-            if summary["args"].get("history", 0):
-                raise ValueError(f"{args.run} was trained with --history: not measured here")
+            past = {k: summary["args"][k] for k in ("history", "history_pad") if k in summary["args"]}
             args.env_id, args.episodes = summary["args"]["env_id"], summary["args"]["eval_episodes"]
             args.seed = summary["args"]["seed"] + experiment.EVAL_SEED_OFFSET
             what = f"the policy of {args.run} (its clean evaluation: {summary['eval']['clean']['mean']:.1f})"
         for std in args.stds:
             kind = args.confounder if std > 0 else "none"
             confounder = confounding.Confounder(kind, std=std, rho=args.rho if kind == "ar1" else 0.0)
-            rows.append((std, noise_cost(args.env_id, confounder, args.episodes, args.seed, policy)))
+            rows.append((std, noise_cost(args.env_id, confounder, args.episodes, args.seed, policy, **past)))
     except (gym.error.Error, ValueError, OSError, KeyError) as e:  # a bad env id or run; no control cost; a bad std
         sys.exit(f"noise_cost.py: {e}")
     name = f"ar1 rho {args.rho}" if args.confounder == "ar1" else args.confounder

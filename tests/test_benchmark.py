@@ -841,6 +841,12 @@ def test_difference_in_differences_and_its_table(tmp_path):
     assert two_envs[0] > 1.8 * one_env[0] and two_envs[1] == one_env[1]
 
 
+def noise_cost_cli(*flags, timeout=300):
+    """benchmark/noise_cost.py run as a user runs it, its output captured."""
+    return subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), *flags], capture_output=True,
+                          text=True, timeout=timeout, check=False)
+
+
 def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise():
     """Test that benchmark/noise_cost.py charges the env's control cost on what the zero action executes: nothing
     without noise (Ant-v4 stands for 1000 steps, a healthy reward of 1 a step, and earns nearly nothing else); under
@@ -864,8 +870,7 @@ def test_noise_cost_measures_the_control_cost_of_the_zero_action_under_the_noise
         parts = healthy - one["cost_per_step"] + one["rest_per_step"]
         assert one["return"] / one["length"] == pytest.approx(parts, rel=1e-6)  # the cost of float32 actions
     for env_id in ("Reacher-v4", "Foo-v0"):
-        out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--env-id", env_id,
-                              "--stds", "0.5", "--episodes", "1"], capture_output=True, text=True, timeout=120)
+        out = noise_cost_cli("--env-id", env_id, "--stds", "0.5", "--episodes", "1", timeout=120)
         lines = [line for line in out.stderr.splitlines() if line.strip()]  # gymnasium warns of v4 ids first
         assert out.returncode != 0 and "Traceback" not in out.stderr, (env_id, lines)
         assert [line for line in lines if line.startswith("noise_cost.py: ")] == lines[-1:], (env_id, lines)
@@ -893,8 +898,9 @@ def test_noise_cost_lean_is_the_share_of_the_noise_the_action_cancels(monkeypatc
 def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path):
     """Test that benchmark/noise_cost.py --run measures a saved SAC actor (trained with the noise's control cost
     refunded) over the run's own evaluation episodes: its clean return there is the run's clean evaluation, the
-    episodes and seeds the run's; the zero action's figures are not what it reports; and that a run trained with
-    --history is refused in one line."""
+    episodes and seeds the run's; the zero action's figures are not what it reports; that a run trained with
+    --history (its empty past padded as a still one) is measured with its past, its clean return its run's again; and
+    that a run without a saved model is one error line and a non-zero exit."""
     import confounding
 
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4",
@@ -909,16 +915,26 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     ours = noise_cost_py.noise_cost("Ant-v4", confounding.Confounder("none"), 2, seed, policy)
     assert ours["return"] == pytest.approx(clean["mean"], abs=1e-6) and ours["length"] == np.mean(clean["lengths"])
     assert ours["cost_per_step"] > 0.0  # the policy's own actions, not the zero action's nothing
-    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--run", str(run), "--stds", "0"],
-                         capture_output=True, text=True, timeout=300)
+    out = noise_cost_cli("--run", str(run), "--stds", "0")
     assert out.returncode == 0, out.stderr[-2000:]
     assert f"(its clean evaluation: {clean['mean']:.1f}) under iid noise, 2 episodes (reset seeds {seed}-{seed + 1})" \
         in out.stdout
     assert (f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['rest_per_step']:.3f} | nan | {ours['length']:.0f} | "
             f"{ours['return']:.1f} |") in out.stdout
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4", "--history",
-               "1", "--eval-episodes", "1", "--eval-confounder-stds", "--save-model", "--run-name", "memory",
-               cwd=tmp_path)
-    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "noise_cost.py"), "--run",
-                          str(tmp_path / "runs" / "memory")], capture_output=True, text=True, timeout=300)
-    assert out.returncode != 0 and out.stderr.strip().splitlines()[-1].startswith("noise_cost.py: ")
+               "1", "--history-pad", "reset", "--confounder", "episodic", "--confounder-std", "0.5", "--eval-episodes", "1",
+               "--eval-confounder-stds", "--save-model", "--run-name", "memory", cwd=tmp_path)
+    memory = tmp_path / "runs" / "memory"
+    out = noise_cost_cli("--run", str(memory), "--confounder", "episodic", "--stds", "0", "0.5")
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary = json.loads((memory / "summary.json").read_text())
+    clean, confounded = (summary["eval"][k] for k in ("clean", "confounded"))
+    rows = [line.split(" | ") for line in out.stdout.splitlines() if line.startswith(("| 0 |", "| 0.5 |"))]
+    assert [float(r[-1].rstrip(" |")) for r in rows] == [round(clean["mean"], 1), round(confounded["mean"], 1)]
+    assert [float(r[-2]) for r in rows] == [np.mean(clean["lengths"]), np.mean(confounded["lengths"])]
+    bare = tmp_path / "bare"  # a run's summary without its model
+    bare.mkdir()
+    (bare / "summary.json").write_text((run / "summary.json").read_text())
+    out = noise_cost_cli("--run", str(bare))
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith("noise_cost.py: ")
