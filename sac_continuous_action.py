@@ -94,6 +94,10 @@ class Args(experiment.RunArgs, experiment.PrecisionArgs):
     """weight of an auxiliary loss on the critics: a linear head on their hidden features predicts the next state's
     change o_{t+1} - o_t, so that the features must infer u from what the agent saw (--history), which the TD
     target alone hardly teaches (docs/confounders.md); 0: off, as in CleanRL's SAC"""
+    history_gru: int = 0
+    """--history: units of a GRU that reads the past transitions, oldest first, its last state beside o_t in each
+    network's input, one set of weights for every lag (HistoryEncoder); 0: the flat past is the input, as frame
+    stacking"""
 
 
 def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0, history_pad="zero"):
@@ -111,10 +115,35 @@ def make_env(env_id, seed, idx, capture_video, run_name, confounder, history=0, 
 
 
 # ALGO LOGIC: initialize agent here:
-class SoftQNetwork(nn.Module):
-    def __init__(self, env, hidden_dim=256, model_dim=0):
+class HistoryEncoder(nn.Module):
+    """--history-gru: x = [o_t, (o_{t-1}, a_{t-1}, 1), ..., (o_{t-H}, a_{t-H}, 1)] (confounding.History) to
+    [o_t, h], h the last state of a GRU (Cho et al. 2014) run over the transitions oldest first, a step
+    (o_{t-k}, a_{t-k}, mask, o_{t-k+1}): with noise-free dynamics a transition reveals its u, so one set of weights
+    reads u's memory off any number of them, where a flat past gives each lag weights of its own (RMA's adaptation
+    module reads its history with a 1-D convolution, Kumar et al. 2021)."""
+
+    def __init__(self, env, history, units):
         super().__init__()
-        n_in = np.array(env.single_observation_space.shape).prod() + np.prod(env.single_action_space.shape)
+        obs_dim, act_dim = (int(np.prod(space.shape)) for space in (env.single_observation_space, env.single_action_space))
+        self.n, self.history = confounding.state_dim(obs_dim, act_dim, history), history
+        self.gru = nn.GRU(2 * self.n + act_dim + 1, units, batch_first=True)
+        self.out_dim = self.n + units
+
+    def forward(self, x):
+        o = x[:, :self.n]
+        past = x[:, self.n:].reshape(len(x), self.history, -1)  # row k-1: (o_{t-k}, a_{t-k}, mask)
+        after = torch.cat([o[:, None], past[:, :-1, :self.n]], 1)  # o_{t-k+1}: o_t, then o_{t-1}, ...
+        with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the recurrence stays fp32
+            _, h = self.gru(torch.cat([past, after], 2).float().flip(1))
+        return torch.cat([o, h[-1]], 1)
+
+
+class SoftQNetwork(nn.Module):
+    def __init__(self, env, hidden_dim=256, model_dim=0, history=0, gru=0):
+        super().__init__()
+        self.encoder = HistoryEncoder(env, history, gru) if gru else None
+        n_in = (self.encoder.out_dim if gru else np.array(env.single_observation_space.shape).prod()) + np.prod(
+            env.single_action_space.shape)
         self.fc1 = nn.Linear(n_in, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, 1)
@@ -122,7 +151,7 @@ class SoftQNetwork(nn.Module):
 
     def forward(self, x, a, model=False):
         """Q(x, a); with ``model`` also the next-state head's prediction from the same features."""
-        x = torch.cat([x, a], 1)
+        x = torch.cat([x if self.encoder is None else self.encoder(x), a], 1)
         x = F.relu(self.fc1(x), inplace=True)  # in place: a Linear's backward does not need its output
         x = F.relu(self.fc2(x), inplace=True)
         with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the output layers stay fp32
@@ -135,9 +164,11 @@ LOG_STD_MIN = -5
 
 
 class Actor(nn.Module):
-    def __init__(self, env, hidden_dim=256):
+    def __init__(self, env, hidden_dim=256, history=0, gru=0):
         super().__init__()
-        self.fc1 = nn.Linear(np.array(env.single_observation_space.shape).prod(), hidden_dim)
+        self.encoder = HistoryEncoder(env, history, gru) if gru else None
+        self.fc1 = nn.Linear(self.encoder.out_dim if gru else np.array(env.single_observation_space.shape).prod(),
+                             hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc_mean = nn.Linear(hidden_dim, np.prod(env.single_action_space.shape))
         self.fc_logstd = nn.Linear(hidden_dim, np.prod(env.single_action_space.shape))
@@ -147,6 +178,7 @@ class Actor(nn.Module):
         self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
 
     def forward(self, x):
+        x = x if self.encoder is None else self.encoder(x)
         x = F.relu(self.fc1(x), inplace=True)
         x = F.relu(self.fc2(x), inplace=True)
         with torch.autocast(x.device.type, enabled=False):  # --precision bf16: the heads and log-density stay fp32
@@ -314,7 +346,9 @@ if __name__ == "__main__":
     experiment.check_args(args, require=[(not args.bootstrap_noise or markov_oracle, (
         f"--bootstrap-noise needs --critic-action executed and --confounder {', '.join(confounding.MARKOV_KINDS)} on "
         "a wrapped env (the noises whose next draw depends on this step's u alone)")),
-        (args.bootstrap_noise or not args.bootstrap_marginal, "--bootstrap-marginal needs --bootstrap-noise")])
+        (args.bootstrap_noise or not args.bootstrap_marginal, "--bootstrap-marginal needs --bootstrap-noise"),
+        (args.history or not args.history_gru, "--history-gru needs --history H >= 1 (the past it reads)")],
+        minimum={"history_gru": 0})
     run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = f"runs/{run_name}"
     if args.track:
@@ -356,11 +390,12 @@ if __name__ == "__main__":
     state_dim = confounding.state_dim(obs_dim, act_dim, args.history)  # o_t, without the history's columns
     model_dim = state_dim if args.model_loss else 0
 
-    actor = Actor(envs, args.hidden_dim).to(device)
-    qf1 = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
-    qf2 = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
-    qf1_target = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
-    qf2_target = SoftQNetwork(envs, args.hidden_dim, model_dim).to(device)
+    past = (args.history, args.history_gru)  # --history-gru: each network's own HistoryEncoder
+    actor = Actor(envs, args.hidden_dim, *past).to(device)
+    qf1 = SoftQNetwork(envs, args.hidden_dim, model_dim, *past).to(device)
+    qf2 = SoftQNetwork(envs, args.hidden_dim, model_dim, *past).to(device)
+    qf1_target = SoftQNetwork(envs, args.hidden_dim, model_dim, *past).to(device)
+    qf2_target = SoftQNetwork(envs, args.hidden_dim, model_dim, *past).to(device)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
     q_params = list(qf1.parameters()) + list(qf2.parameters())  # a list: it is iterated more than once

@@ -91,7 +91,7 @@ def load_policy(run: Path, sample: bool = False):
     env = make(args["env_id"], Confounder("none"), history=args.get("history", 0))
     space = types.SimpleNamespace(single_observation_space=env.observation_space, single_action_space=env.action_space)
     env.close()
-    actor = sac.Actor(space, args["hidden_dim"])
+    actor = sac.Actor(space, args["hidden_dim"], args.get("history", 0), args.get("history_gru", 0))
     actor.load_state_dict(torch.load(models[0], weights_only=True)[0])
 
     @torch.no_grad()

@@ -719,11 +719,13 @@ METHOD_COLORS = {"sac": "#1f77b4", "oracle": "#2ca02c", "sac_qexec": "#2ca02c", 
                  "dosac": "#ff7f0e", "dosac_own": "#ffbb78", "dosac_shuffled": "#8c564b", "dosac_buffer": "#e377c2",
                  "dosac_buffer_k4": "#7f7f7f", "dosac_buffer_bdexec": "#bcbd22", "dosac_qexec": "#17becf",
                  "dosac_qiv": "#c49c94", "sac_h1": "#9467bd", "sac_h4": "#5b2c83", "sac_h16": "#c5b0d5",
-                 "sac_h1_model": "#e7298a", "sac_h1_model_reset": "#a6761d",
+                 "sac_h1_model": "#e7298a", "sac_h1_model_reset": "#a6761d", "sac_h16_gru": "#1b9e77",
+                 "sac_h16_gru_model_reset": "#66a61e",
                  "sac_trained_clean": "#000000", "sac_paper_hp": "#aec7e8", "td3": "#98df8a", "ddpg": "#ff9896",
                  "ppo": "#dbdb8d", "rpo": "#9edae5", "ace": "#f7b6d2"}
 # the methods a panel of curves shows first (at most PANEL_METHODS; the report's tables have every one)
-PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_model_reset", "sac_h4", "sac_qiv",
+PANEL_ORDER = ["sac", "oracle", "sac_qexec", "sac_h1", "sac_h1_model", "sac_h1_model_reset", "sac_h16_gru_model_reset",
+               "sac_h16_gru", "sac_h4", "sac_qiv",
                "dosac", "sac_h16", "dosac_own", "dosac_buffer_bdexec", "dosac_qexec", "dosac_qiv", "dosac_shuffled", "dosac_buffer",
                "dosac_buffer_k4"]
 PANEL_METHODS = 6
@@ -746,7 +748,9 @@ DISPLAY = {"sac": "SAC", "sac_qexec": "oracle (critic on a + u)", "oracle": "ora
            "sac_h4": "SAC, history 4", "sac_h16": "SAC, history 16", "dosac": "DoSAC (paper mode)",
            "dosac_own": "DoSAC (its own width 512, lr 1e-3)",
            "sac_h1_model": "SAC, history 1, next-state loss",
-           "sac_h1_model_reset": "SAC, history 1, next-state loss, still past"}
+           "sac_h1_model_reset": "SAC, history 1, next-state loss, still past",
+           "sac_h16_gru": "SAC, history 16 through a GRU",
+           "sac_h16_gru_model_reset": "SAC, history 16 through a GRU, next-state loss, still past"}
 
 
 def display(label):

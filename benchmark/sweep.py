@@ -166,6 +166,9 @@ def mujoco_map_cells():
     methods = {"sac": ("sac", []), "oracle": ("sac", ["--critic-action", "executed"]),
                "sac_h1": ("sac", ["--history", "1"]), "sac_h4": ("sac", ["--history", "4"]),
                "sac_h16": ("sac", ["--history", "16"]), "sac_qiv": ("sac", ["--critic-action", "iv"]),
+               "sac_h16_gru": ("sac", ["--history", "16", "--history-gru", "32"]),  # the same past, one GRU's weights
+               "sac_h16_gru_model_reset": ("sac", ["--history", "16", "--history-gru", "32", "--model-loss", "1",
+                                                   "--history-pad", "reset"]),
                "sac_h1_model": ("sac", ["--history", "1", "--model-loss", "1"]),  # untuned weight 1
                "sac_h1_model_reset": ("sac", ["--history", "1", "--model-loss", "1", "--history-pad", "reset"]),
                "dosac": ("dosac", []),  # paper mode at SAC's width and learning rates (same)

@@ -488,7 +488,7 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     alone trained without noise, and SAC and the oracle with the noise's control cost refunded (on the nominal action,
     or its mean as a constant) on Ant-v4 only."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert lines[0] == "mujoco-map: 33 runs, 0 already done, 33 to run"
+    assert lines[0] == "mujoco-map: 39 runs, 0 already done, 39 to run"
     clean = [line for line in lines[1:] if "--confounder none" in line]
     assert len(clean) == 1 and "--exp-name none_sac " in clean[0] and "--critic-action" not in clean[0]
     assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line for line in lines[1:])
@@ -500,6 +500,8 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert "--confounder episodic --critic-action executed" in oracle
     assert "--confounder ar1 --confounder-rho 0.95" in next(line for line in lines if "--exp-name ar1_sac " in line)
     assert "--history 16" in next(line for line in lines if "--exp-name iid_sac_h16 " in line)
+    assert "--history 16 --history-gru 32 --model-loss 1 --history-pad reset" in next(
+        line for line in lines if "--exp-name episodic_sac_h16_gru_model_reset " in line)
     assert "--history 1 --model-loss 1" in next(line for line in lines if "--exp-name episodic_sac_h1_model " in line)
     assert "--history 1 --model-loss 1 --history-pad reset" in next(
         line for line in lines if "--exp-name episodic_sac_h1_model_reset " in line)
@@ -518,7 +520,7 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 45 runs, 0 already done, 45 to run"  # Reacher's 33, 6 refunded, 6 noisy bootstraps
+    assert ant[0] == "mujoco-map: 51 runs, 0 already done, 51 to run"  # Reacher's 39, 6 refunded, 6 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
         == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
             "iidrefund_oracle", "iidrefund_sac"]
@@ -899,7 +901,8 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     """Test that benchmark/noise_cost.py --run measures a saved SAC actor (trained with the noise's control cost
     refunded) over the run's own evaluation episodes: its clean return there is the run's clean evaluation, the
     episodes and seeds the run's; the zero action's figures are not what it reports; that a run trained with
-    --history (its empty past padded as a still one) is measured with its past, its clean return its run's again; and
+    --history (its empty past padded as a still one, read by a GRU) is measured with its past, its clean return its
+    run's again; and
     that a run without a saved model is one error line and a non-zero exit."""
     import confounding
 
@@ -922,7 +925,8 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     assert (f"| {ours['cost_per_step']:.3f} | 1.000 | {ours['rest_per_step']:.3f} | nan | {ours['length']:.0f} | "
             f"{ours['return']:.1f} |") in out.stdout
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4", "--history",
-               "1", "--history-pad", "reset", "--confounder", "episodic", "--confounder-std", "0.5", "--eval-episodes", "1",
+               "1", "--history-pad", "reset", "--history-gru", "8", "--confounder", "episodic", "--confounder-std", "0.5",
+               "--eval-episodes", "1",
                "--eval-confounder-stds", "--save-model", "--run-name", "memory", cwd=tmp_path)
     memory = tmp_path / "runs" / "memory"
     out = noise_cost_cli("--run", str(memory), "--confounder", "episodic", "--stds", "0", "0.5")

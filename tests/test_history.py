@@ -196,11 +196,13 @@ def test_every_script_trains_and_evaluates_with_history(script, tmp_path):
                                            ("sac_continuous_action.py", ["--model-loss", "1"]),
                                            ("sac_continuous_action.py",
                                             ["--model-loss", "1", "--history-pad", "reset"]),
+                                           ("sac_continuous_action.py", ["--model-loss", "1", "--history-gru", "8"]),
                                            ("dosac_continuous_action.py", ["--model-loss", "1"])])
 def test_history_run_resumes_to_identical_numbers(script, extra, tmp_path):
     """Test that a --history run stopped by SIGTERM resumes to the numbers of an uninterrupted one: the wrapper's
     past transitions are in the checkpoint (without them the resumed episode would see an empty history), and so
-    are the critics' next-state heads of --model-loss (whose error is logged as losses/model_error)."""
+    are the critics' next-state heads of --model-loss (whose error is logged as losses/model_error) and the GRUs of
+    --history-gru."""
     args = [*flags(script), "--history", "3", *extra]
     run_script(script, *args, "--run-name", "straight", cwd=tmp_path)
     assert ("losses/model_error" in scalar_tags(tmp_path, "straight")) == bool(extra)
@@ -210,6 +212,35 @@ def test_history_run_resumes_to_identical_numbers(script, extra, tmp_path):
     proc = run_script(script, *args, "--run-name", "run", cwd=tmp_path)
     assert "resuming from runs/run/checkpoint.pt" in proc.stderr
     assert numbers(read_summary(tmp_path, "run")) == numbers(read_summary(tmp_path, "straight"))
+
+
+def test_history_gru_reads_each_transition_oldest_first():
+    """Test that sac_continuous_action.py's HistoryEncoder feeds its GRU, for the History observation of step t, the
+    transitions (o_{t-k}, a_{t-k}, mask, o_{t-k+1}) from k = H down to 1, a lag not yet lived with its mask 0, and
+    returns o_t beside the GRU's last state; and that a network built with it reads the past through it."""
+    env, length = History(gym.make("Pendulum-v1"), length=3), 3
+    space = types.SimpleNamespace(single_observation_space=env.observation_space, single_action_space=env.action_space)
+    obs, actions = [env.reset(seed=0)[0]], [np.array([0.1 * (t + 1)], np.float32) for t in range(4)]
+    for a in actions:
+        obs.append(env.step(a)[0])
+    torch.manual_seed(0)
+    encoder = sac.HistoryEncoder(space, length, 5)
+    seen = []
+    encoder.gru.register_forward_hook(lambda module, inputs, output: seen.append(inputs[0]))
+    x = torch.as_tensor(np.stack([obs[4], obs[1]]))  # step 4: a full past; step 1: one lag lived
+    out = encoder(x)
+    raw = [o[:3] for o in obs]
+    full = np.stack([np.concatenate([raw[t], actions[t], [1.0], raw[t + 1]]) for t in (1, 2, 3)])
+    assert seen[0].shape == (2, 3, 2 * 3 + 1 + 1)
+    assert np.allclose(seen[0][0].numpy(), full)
+    assert np.allclose(seen[0][1, 2].numpy(), np.concatenate([raw[0], actions[0], [1.0], raw[1]]))
+    assert np.all(seen[0][1, :2, 3:5].numpy() == 0.0)  # the lags not lived: no action, mask 0
+    _, h = encoder.gru(seen[0])
+    assert torch.equal(out, torch.cat([x[:, :3], h[-1]], 1))
+    actor = sac.Actor(space, 16, length, 5)
+    moved = x.clone()
+    moved[:, 3 + 3] += 1.0  # a_{t-1} only
+    assert actor.encoder is not None and not torch.allclose(actor(x)[0], actor(moved)[0])
 
 
 def test_lq_rollout_gains_agree_with_the_grid_for_a_memoryless_agent():

@@ -148,6 +148,8 @@ CASES += [("sac_continuous_action.py", ["--bootstrap-marginal", "--critic-action
                                         "--learning-starts", "100"], "--bootstrap-marginal needs --bootstrap-noise")]
 CASES += [(script, ["--history", "1", "--history-pad", "mirror"], "--history-pad must be one of zero, reset")
           for script in ("sac_continuous_action.py", "ppo_continuous_action.py")]
+CASES += [("sac_continuous_action.py", ["--history-gru", "8"], "--history-gru needs --history H >= 1"),
+          ("sac_continuous_action.py", ["--history", "2", "--history-gru", "-1"], "--history-gru must be >= 0")]
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0][:5]}-{c[2][:30]}" for c in CASES])
