@@ -142,8 +142,8 @@ class SoftQNetwork(nn.Module):
     def __init__(self, env, hidden_dim=256, model_dim=0, history=0, gru=0):
         super().__init__()
         self.encoder = HistoryEncoder(env, history, gru) if gru else None
-        n_in = (self.encoder.out_dim if gru else np.array(env.single_observation_space.shape).prod()) + np.prod(
-            env.single_action_space.shape)
+        n_obs = self.encoder.out_dim if gru else np.array(env.single_observation_space.shape).prod()
+        n_in = n_obs + np.prod(env.single_action_space.shape)
         self.fc1 = nn.Linear(n_in, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, 1)

@@ -902,8 +902,7 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     refunded) over the run's own evaluation episodes: its clean return there is the run's clean evaluation, the
     episodes and seeds the run's; the zero action's figures are not what it reports; that a run trained with
     --history (its empty past padded as a still one, read by a GRU) is measured with its past, its clean return its
-    run's again; and
-    that a run without a saved model is one error line and a non-zero exit."""
+    run's again; and that a run without a saved model is one error line and a non-zero exit."""
     import confounding
 
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4",
@@ -926,8 +925,7 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
             f"{ours['return']:.1f} |") in out.stdout
     run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Ant-v4", "--history",
                "1", "--history-pad", "reset", "--history-gru", "8", "--confounder", "episodic", "--confounder-std", "0.5",
-               "--eval-episodes", "1",
-               "--eval-confounder-stds", "--save-model", "--run-name", "memory", cwd=tmp_path)
+               "--eval-episodes", "1", "--eval-confounder-stds", "--save-model", "--run-name", "memory", cwd=tmp_path)
     memory = tmp_path / "runs" / "memory"
     out = noise_cost_cli("--run", str(memory), "--confounder", "episodic", "--stds", "0", "0.5")
     assert out.returncode == 0, out.stderr[-2000:]
