@@ -125,7 +125,8 @@ MAP_CONFOUNDERS = {"iid": ["--confounder", "iid"], "ar1": ["--confounder", "ar1"
 # reveals; SAC and the oracle only, to test the residual-share account's scaling (docs/results.md, Reacher)
 MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other confounder: std 0.5
 # none: SAC trained without noise, the reference for what training under each noise costs (its evaluation under
-# noise is the appendix protocol's iid at std 0.5); its oracle would be SAC itself
+# noise is the appendix protocol's iid at std 0.5); its oracle would be SAC itself; none_sac_h1: the same with
+# --history 1, what the past's inputs cost where there is no noise to infer (docs/results.md, Ant)
 # iidrefund: iid noise with the env's control cost charged on the nominal action (the noise's own cost refunded),
 # SAC and the oracle, on Ant-v4 only: there the noise alone costs 0.9 a step against a healthy reward of 1
 # (docs/results.md, Ant); Reacher has no control_cost to move, Hopper's and Walker2d's weights are 1e-3
@@ -142,7 +143,7 @@ MAP_STDS = {"iidinnov": round(0.5 * math.sqrt(1 - 0.95**2), 4)}  # every other c
 # episodicboot: the same under the episodic bias, where the next noise is this one (u' = u): does the draw given u
 # keep the oracle's return under the bias, where the noise persists longest? episodicmargboot: its control, u' from
 # the marginal
-MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac",), "iidrefund": ("sac", "oracle"),
+MAP_ONLY = {"iidinnov": ("sac", "oracle"), "none": ("sac", "sac_h1"), "iidrefund": ("sac", "oracle"),
             "iidmean": ("sac", "oracle"), "iidexpected": ("sac", "oracle"), "iidboot": ("oracle",),
             "iidmeanboot": ("oracle",), "ar1boot": ("oracle",), "ar1margboot": ("oracle",),
             "episodicboot": ("oracle",), "episodicmargboot": ("oracle",)}  # only some methods

@@ -485,12 +485,14 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
     (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, SAC
     and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), SAC
-    alone trained without noise, and SAC and the oracle with the noise's control cost refunded (on the nominal action,
+    alone, and with --history 1, trained without noise, and SAC and the oracle with the noise's control cost refunded (on the nominal action,
     or its mean as a constant) on Ant-v4 only."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
-    assert lines[0] == "mujoco-map: 39 runs, 0 already done, 39 to run"
+    assert lines[0] == "mujoco-map: 40 runs, 0 already done, 40 to run"
     clean = [line for line in lines[1:] if "--confounder none" in line]
-    assert len(clean) == 1 and "--exp-name none_sac " in clean[0] and "--critic-action" not in clean[0]
+    assert sorted(line.split("--exp-name ")[1].split()[0] for line in clean) == ["none_sac", "none_sac_h1"]
+    assert all("--critic-action" not in line for line in clean)
+    assert "--history 1" in clean[1] and "--history" not in clean[0]
     assert all("--env-id Reacher-v4" in line and "--total-timesteps 20000" in line for line in lines[1:])
     innov = [line for line in lines[1:] if "--exp-name iidinnov_" in line]
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in innov) == ["iidinnov_oracle", "iidinnov_sac"]
@@ -520,7 +522,7 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     assert all("--confounder-ctrl-cost" not in line for line in refund[1:] if line not in refunded)
     ant = sweep("--experiment", "mujoco-map", "--env-ids", "Ant-v4", "--seeds", "1", "--dry-run",
                 cwd=tmp_path).stdout.splitlines()
-    assert ant[0] == "mujoco-map: 51 runs, 0 already done, 51 to run"  # Reacher's 39, 6 refunded, 6 noisy bootstraps
+    assert ant[0] == "mujoco-map: 52 runs, 0 already done, 52 to run"  # Reacher's 40, 6 refunded, 6 noisy bootstraps
     assert sorted(line.split("--exp-name ")[1].split()[0] for line in ant[1:] if "--confounder-ctrl-cost" in line) \
         == ["iidexpected_oracle", "iidexpected_sac", "iidmean_oracle", "iidmean_sac", "iidmeanboot_oracle",
             "iidrefund_oracle", "iidrefund_sac"]
