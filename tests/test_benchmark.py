@@ -485,8 +485,8 @@ def test_mujoco_map_plans_each_cell_on_each_env_at_its_budget(tmp_path):
     """Test that mujoco-map runs its cells on Reacher-v4 by default at 20k steps, on each of --env-ids otherwise
     (100k for the others), SAC and the oracle under each confounder at std 0.5, history cells with their H, SAC
     and the oracle only under iid noise at the std of AR(1) rho 0.95's innovation, 0.5 sqrt(1 - 0.95^2), SAC
-    alone, and with --history 1, trained without noise, and SAC and the oracle with the noise's control cost refunded (on the nominal action,
-    or its mean as a constant) on Ant-v4 only."""
+    alone, and with --history 1, trained without noise, and SAC and the oracle with the noise's control cost
+    refunded (on the nominal action, or its mean as a constant) on Ant-v4 only."""
     lines = sweep("--experiment", "mujoco-map", "--seeds", "1", "--dry-run", cwd=tmp_path).stdout.splitlines()
     assert lines[0] == "mujoco-map: 40 runs, 0 already done, 40 to run"
     clean = [line for line in lines[1:] if "--confounder none" in line]
