@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import slurm_cluster
+from benchmark import critic_value as critic_value_py
 from benchmark import noise_cost as noise_cost_py
 from benchmark import report as report_py
 from benchmark import speed as speed_py
@@ -942,3 +943,62 @@ def test_noise_cost_of_a_saved_policy_repeats_its_runs_clean_evaluation(tmp_path
     out = noise_cost_cli("--run", str(bare))
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert out.stderr.strip().splitlines()[-1].startswith("noise_cost.py: ")
+
+
+def direct_return_to_go(reward, cost, length, gamma, horizon=None):
+    """The mean over t of an episode's soft return-to-go, summed step by step: r on every step, the entropy cost c on
+    every step after the first, to the end (or to ``horizon`` steps for an episode that goes on)."""
+    total = 0.0
+    for t in range(length):
+        steps = horizon if horizon else length - t
+        total += sum(gamma**k * reward for k in range(steps)) - sum(gamma**k * cost for k in range(1, steps))
+    return total / length
+
+
+def test_critic_value_return_to_go_is_the_discounted_sum_to_the_episode_end():
+    assert critic_value_py.soft_return_to_go(-0.5, 0.3, 7, 0.9, cut=False) == pytest.approx(
+        direct_return_to_go(-0.5, 0.3, 7, 0.9))
+    # a cut episode goes on for ever: the sum over a long horizon, from every step alike
+    assert critic_value_py.soft_return_to_go(0.7, 0.2, 5, 0.9, cut=True) == pytest.approx(
+        direct_return_to_go(0.7, 0.2, 5, 0.9, horizon=400))
+
+
+def test_critic_value_reads_the_window_of_a_runs_events(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(tmp_path))
+    for step in range(100, 1100, 100):  # the critic's value and alpha as the scripts log them, every 100 steps
+        inside = 200 <= step <= 800
+        writer.add_scalar("losses/qf1_values", 10.0 if inside else 99.0, step)
+        writer.add_scalar("losses/alpha", 0.1, step)
+        writer.add_scalar("losses/alpha_loss", -0.1 * (2.5 - 1), step)  # log pi 2.5, |A| = 1
+    for step, ret, length in [(150, 500.0, 10), (400, -25.0, 50), (700, 40.0, 200), (900, 700.0, 10)]:
+        writer.add_scalar("charts/episodic_return", ret, step)
+        writer.add_scalar("charts/episodic_length", length, step)
+    writer.close()
+    got = critic_value_py.critic_gap(tmp_path, (200, 800), 0.99, act_dim=1, max_steps=200)
+    # the two episodes that ended in the window: one ended at 50 steps, one was cut at the limit of 200
+    mc = (direct_return_to_go(-0.5, 0.25, 50, 0.99) + direct_return_to_go(0.2, 0.25, 200, 0.99, horizon=3000)) / 2
+    assert got["q"] == pytest.approx(10.0) and got["mc"] == pytest.approx(mc, rel=1e-4)
+    assert got["gap"] == pytest.approx(10.0 - mc, rel=1e-4)
+    with pytest.raises(ValueError, match="no charts/episodic_return between steps 1000 and 1100"):
+        critic_value_py.critic_gap(tmp_path, (1000, 1100), 0.99, act_dim=1, max_steps=200)
+
+
+def test_critic_value_of_a_sac_run_and_its_bad_input(tmp_path):
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "Pendulum-v1",
+               "--exp-name", "tiny", cwd=tmp_path)
+    cli = [sys.executable, str(ROOT / "benchmark" / "critic_value.py"), str(tmp_path / "runs"), "--env-id",
+           "Pendulum-v1", "--window", "0", "500"]
+    out = subprocess.run([*cli, "--cells", "tiny"], check=False, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    run = next((tmp_path / "runs").iterdir())
+    got = critic_value_py.critic_gap(run, (0, 500), 0.99, act_dim=1, max_steps=200)
+    row = f"| tiny | 1 | {got['q']:.1f} | {got['mc']:.1f} | {got['gap']:+.1f} (one seed: no interval) | {got['gap']:+.0f} |"
+    assert row in out.stdout
+    for flags, message in [(["--cells", "other"], "no finished run of other on Pendulum-v1"),
+                           (["--cells", "tiny", "--window", "600", "700"], "no losses/qf1_values between steps 600"),
+                           (["--cells", "tiny", "--env-id", "Nope-v0"], "unknown env id 'Nope-v0'")]:
+        out = subprocess.run([*cli, *flags], check=False, capture_output=True, text=True, timeout=300)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert out.stderr.strip().splitlines()[-1].startswith("critic_value.py: ") and message in out.stderr
