@@ -80,9 +80,9 @@ def still_line(policy, history: int) -> tuple[float, float]:
     return float(actions[len(s) // 2]), -float(np.polyfit(s[:, 0], actions, 1)[0])
 
 
-def load_policy(run: Path, sample: bool = False):
-    """The policy of a run's saved sac_continuous_action.py actor, on any env: the deterministic tanh(mean), or
-    with ``sample`` an action drawn as in training (from the global torch RNG); and the run's summary."""
+def load_networks(run: Path):
+    """A run's saved sac_continuous_action.py actor and first critic (``--save-model``), on any env, and the run's
+    summary."""
     summary = json.loads((run / "summary.json").read_text())
     args = summary["args"]
     models = sorted(run.glob("*.cleanrl_model"))
@@ -91,8 +91,20 @@ def load_policy(run: Path, sample: bool = False):
     env = make(args["env_id"], Confounder("none"), history=args.get("history", 0))
     space = types.SimpleNamespace(single_observation_space=env.observation_space, single_action_space=env.action_space)
     env.close()
-    actor = sac.Actor(space, args["hidden_dim"], args.get("history", 0), args.get("history_gru", 0))
-    actor.load_state_dict(torch.load(models[0], weights_only=True)[0])
+    history, gru = args.get("history", 0), args.get("history_gru", 0)
+    actor_state, qf1_state = torch.load(models[0], weights_only=True)[:2]
+    actor = sac.Actor(space, args["hidden_dim"], history, gru)
+    actor.load_state_dict(actor_state)
+    model_dim = qf1_state["fc_model.weight"].shape[0] if "fc_model.weight" in qf1_state else 0  # --model-loss
+    qf1 = sac.SoftQNetwork(space, args["hidden_dim"], model_dim, history, gru)
+    qf1.load_state_dict(qf1_state)
+    return actor, qf1, summary
+
+
+def load_policy(run: Path, sample: bool = False):
+    """The policy of a run's saved sac_continuous_action.py actor, on any env: the deterministic tanh(mean), or
+    with ``sample`` an action drawn as in training (from the global torch RNG); and the run's summary."""
+    actor, _, summary = load_networks(run)
 
     @torch.no_grad()
     def policy(x):

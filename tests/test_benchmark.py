@@ -1002,3 +1002,50 @@ def test_critic_value_of_a_sac_run_and_its_bad_input(tmp_path):
         out = subprocess.run([*cli, *flags], check=False, capture_output=True, text=True, timeout=300)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert out.stderr.strip().splitlines()[-1].startswith("critic_value.py: ") and message in out.stderr
+
+
+def test_critic_value_soft_returns_are_the_critic_targets_sum():
+    rng = np.random.default_rng(0)
+    rewards, log_pis, alpha, gamma = rng.normal(size=9), rng.normal(size=9), 0.3, 0.9
+    direct = [sum(gamma**k * rewards[t + k] for k in range(9 - t))
+              - alpha * sum(gamma**k * log_pis[t + k] for k in range(1, 9 - t)) for t in range(9)]
+    assert critic_value_py.soft_returns(rewards, log_pis, alpha, gamma) == pytest.approx(direct)
+
+
+def test_critic_value_run_sets_a_saved_critic_against_its_own_episodes(tmp_path):
+    import torch
+
+    run_script("sac_continuous_action.py", *TINY_FLAGS["sac_continuous_action.py"], "--env-id", "InvertedPendulum-v4",
+               "--no-autotune", "--alpha", "0", "--confounder", "episodic", "--confounder-std", "0.5",
+               "--save-model", "--run-name", "saved", cwd=tmp_path)
+    run = tmp_path / "runs" / "saved"
+    model = next(run.glob("*.cleanrl_model"))
+    actor, qf1, qf2 = torch.load(model, weights_only=True)
+    qf1["fc3.weight"].zero_(), qf1["fc3.bias"].fill_(3.0)  # a critic that says 3 everywhere
+    torch.save((actor, qf1, qf2), model)
+    got = critic_value_py.rollout_gap(run, episodes=3, seed=50)
+    # InvertedPendulum pays 1 a step and this policy falls long before the limit: with alpha 0 the return-to-go
+    # of step t of an episode of L steps is sum_{k < L - t} gamma^k
+    assert all(length < 1000 for length in got["lengths"]) and got["steps"] == sum(got["lengths"])
+    g = np.mean([(1 - 0.99 ** (length - t)) / (1 - 0.99) for length in got["lengths"] for t in range(length)])
+    assert got["q"] == pytest.approx(3.0) and got["g"] == pytest.approx(g) and got["gap"] == pytest.approx(3.0 - g)
+    assert got == critic_value_py.rollout_gap(run, episodes=3, seed=50)  # the same seed, the same episodes
+    cli = [sys.executable, str(ROOT / "benchmark" / "critic_value.py")]
+    out = subprocess.run([*cli, "--run", str(run), "--episodes", "3", "--seed", "50"], check=False,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"| 3.0 | {g:.1f} | {3.0 - g:+.1f} |" in out.stdout
+    (tmp_path / "bare").mkdir()  # a run's summary without its model
+    (tmp_path / "bare" / "summary.json").write_text((run / "summary.json").read_text())
+    oracle = tmp_path / "oracle"  # the same run as if its critic took the executed action
+    shutil.copytree(run, oracle)
+    summary = json.loads((oracle / "summary.json").read_text())
+    summary["args"]["critic_action"] = "executed"
+    (oracle / "summary.json").write_text(json.dumps(summary))
+    for flags, message in [(["--run", str(tmp_path / "bare")], "has no .cleanrl_model"),
+                           (["--run", str(oracle)], "its critic takes the executed action"),
+                           (["--run", str(run), "--episodes", "0"], "--episodes must be >= 1"),
+                           (["--env-id", "Ant-v4"], "give folders, --env-id and --cells")]:
+        out = subprocess.run([*cli, *flags], check=False, capture_output=True, text=True, timeout=300)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert out.stderr.strip().splitlines()[-1].startswith("critic_value.py: ") and message in out.stderr
