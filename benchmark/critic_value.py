@@ -22,7 +22,7 @@ return-to-go, G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}), alpha the run's 
 folder of its TensorBoard events where they are not beside the model). An episode cut at the env's limit has no
 value after it, so its last 500 steps (gamma^500 < 0.007) are left out.
 
-    python benchmark/critic_value.py --run results/mujoco_map_100k_models/Ant-v4__episodic_sac_h1__1 \
+    python benchmark/critic_value.py --run results/mujoco_map_100k_models/Ant-v4__episodic_sac_h1__1 \\
         --events results/mujoco_map_100k/runs/mujoco-map-100k-models/Ant-v4__episodic_sac_h1__1
 """
 import argparse
@@ -36,7 +36,7 @@ from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import report  # benchmark/report.py: load_runs
+import report  # benchmark/report.py: load_runs, scalars
 from lq_history_gains import load_networks  # a saved sac_continuous_action.py actor and critic, on any env
 
 import confounding
@@ -53,32 +53,25 @@ def soft_return_to_go(reward: float, entropy_cost: float, length: int, gamma: fl
     return float(np.mean(reward * steps - entropy_cost * (steps - 1)))
 
 
-def scalars(run_dir, tag):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    acc.Reload()
-    return {e.step: e.value for e in acc.Scalars(tag)} if tag in acc.Tags()["scalars"] else {}
-
-
 def critic_gap(run_dir, window, gamma, act_dim, max_steps) -> dict:
     """{"q", "mc", "gap"} of one run over the window (lo, hi) of global steps: the critic's mean value, the soft
     return-to-go of the episodes that ended in the window (soft_return_to_go, alpha and log pi their means there),
     and their difference. Raises ValueError where the window holds no critic value, no episode or no alpha loss."""
     lo, hi = window
-    inside = {tag: {s: v for s, v in scalars(run_dir, tag).items() if lo <= s <= hi}
+    logged = report.scalars(run_dir)
+    inside = {tag: [(s, v) for s, v in logged.get(tag, []) if lo <= s <= hi]
               for tag in ("losses/qf1_values", "charts/episodic_return", "charts/episodic_length", "losses/alpha",
                           "losses/alpha_loss")}
     for tag, values in inside.items():
         if not values:
             raise ValueError(f"{run_dir}: no {tag} between steps {lo} and {hi}")
-    alpha = inside["losses/alpha"]
-    log_pi = np.mean([-loss / alpha[s] + act_dim for s, loss in inside["losses/alpha_loss"].items() if s in alpha])
+    alpha = dict(inside["losses/alpha"])
+    log_pi = np.mean([-loss / alpha[s] + act_dim for s, loss in inside["losses/alpha_loss"] if s in alpha])
     cost = float(np.mean(list(alpha.values()))) * float(log_pi)
-    lengths = inside["charts/episodic_length"]
-    mc = np.mean([soft_return_to_go(ret / lengths[s], cost, int(lengths[s]), gamma, int(lengths[s]) >= max_steps)
-                  for s, ret in inside["charts/episodic_return"].items() if s in lengths])
-    q = float(np.mean(list(inside["losses/qf1_values"].values())))
+    # an episode's return and length are logged together, in the same order
+    mc = np.mean([soft_return_to_go(ret / length, cost, int(length), gamma, int(length) >= max_steps)
+                  for (_, ret), (_, length) in zip(inside["charts/episodic_return"], inside["charts/episodic_length"])])
+    q = float(np.mean([v for _, v in inside["losses/qf1_values"]]))
     return {"q": q, "mc": float(mc), "gap": q - float(mc)}
 
 
@@ -107,10 +100,10 @@ def rollout_gap(run: Path, episodes: int, seed: int, events: Path | None = None)
                          "is read")
     alpha = a["alpha"]
     if a.get("autotune", True):
-        logged = scalars(events or run, "losses/alpha")
+        logged = report.scalars(events or run).get("losses/alpha")
         if not logged:
             raise ValueError(f"{events or run}: no losses/alpha in its TensorBoard events (--events)")
-        alpha = logged[max(logged)]
+        alpha = logged[-1][1]
     env = confounding.make(a["env_id"], experiment.confounder_from_args(argparse.Namespace(**a)), seed=seed,
                            history=a.get("history", 0), history_pad=a.get("history_pad", "zero"))
     torch.manual_seed(seed)
@@ -120,7 +113,9 @@ def rollout_gap(run: Path, episodes: int, seed: int, events: Path | None = None)
         seen, actions, rewards, log_pis = [], [], [], []
         while True:
             action, log_pi, _ = actor.get_action(torch.as_tensor(obs[None], dtype=torch.float32))
-            seen.append(obs), actions.append(action[0].numpy()), log_pis.append(log_pi.item())
+            seen.append(obs)
+            actions.append(action[0].numpy())
+            log_pis.append(log_pi.item())
             obs, reward, terminated, truncated, _ = env.step(actions[-1])
             rewards.append(reward)
             if terminated or truncated:
@@ -128,8 +123,8 @@ def rollout_gap(run: Path, episodes: int, seed: int, events: Path | None = None)
         keep = len(rewards) if terminated else len(rewards) - TAIL
         lengths.append(len(rewards))
         if keep > 0:
-            q = qf1(torch.as_tensor(np.array(seen[:keep]), dtype=torch.float32), torch.stack(
-                [torch.as_tensor(x) for x in actions[:keep]]))
+            q = qf1(torch.as_tensor(np.array(seen[:keep]), dtype=torch.float32),
+                    torch.as_tensor(np.array(actions[:keep])))
             qs.extend(q.view(-1).tolist())
             gs.extend(soft_returns(rewards, log_pis, alpha, a["gamma"])[:keep])
     env.close()
@@ -180,7 +175,8 @@ def main(argv=None):
         mine = sorted((r for r in runs if r["env"] == args.env_id and r["summary"]["args"]["exp_name"] == cell),
                       key=lambda r: r["seed"])
         if not mine:
-            sys.exit(f"critic_value.py: no finished run of {cell} on {args.env_id} in {', '.join(map(str, args.folders))}")
+            folders = ", ".join(map(str, args.folders))
+            sys.exit(f"critic_value.py: no finished run of {cell} on {args.env_id} in {folders}")
         try:
             rows = [critic_gap(r["dir"], args.window, r["summary"]["args"]["gamma"], act_dim, max_steps)
                     for r in mine]

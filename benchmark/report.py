@@ -688,16 +688,21 @@ def _describe(confounder):
     return f"{kind} mean={confounder['mean']} std={confounder['std']}{extra}"
 
 
-def training_curve(run_dir, n=50):
-    """charts/episodic_return from the run's TensorBoard events as (steps, returns)."""
+def scalars(run_dir):
+    """Every scalar tag of a run's TensorBoard events, read once: {tag: [(step, value), ...]} in the order logged."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
-    if "charts/episodic_return" not in acc.Tags()["scalars"]:
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def training_curve(run_dir, n=50):
+    """charts/episodic_return from the run's TensorBoard events as (steps, returns)."""
+    events = scalars(run_dir).get("charts/episodic_return")
+    if events is None:
         return None
-    events = acc.Scalars("charts/episodic_return")
-    return np.array([e.step for e in events]), np.array([e.value for e in events])
+    return np.array([step for step, _ in events]), np.array([value for _, value in events])
 
 
 def band(ax, curves, label, color=None):
